@@ -117,7 +117,19 @@ def robust_estimator(name: str, k: float | None = None):
     if not (isinstance(k, (int, float, np.floating)) and np.isfinite(k) and k > 0):
         raise ValueError(f"`robust_k` must be a positive number of sigmas, got {k!r}")
     est = gtsam.noiseModel.mEstimator
-    return (est.Huber if name == "huber" else est.Cauchy).Create(float(k))
+    out = (est.Huber if name == "huber" else est.Cauchy).Create(float(k))
+    _KNOWN_ESTIMATORS[id(out)] = (out, name, float(k))
+    return out
+
+
+_KNOWN_ESTIMATORS: dict = {}
+"""id -> (estimator, name, k) of the estimators made by `robust_estimator`: their loss and weight
+are evaluated in numpy (GTSAM's formulas) instead of one C++ call per observation."""
+
+
+def _known(estimator):
+    e = _KNOWN_ESTIMATORS.get(id(estimator))
+    return e[1:] if e is not None and e[0] is estimator else None
 
 
 def robust_sqrt_weights(estimator, norms) -> np.ndarray:
@@ -133,6 +145,13 @@ def robust_sqrt_weights(estimator, norms) -> np.ndarray:
     e = np.asarray(norms, float)
     if estimator is None:
         return np.ones_like(e)
+    known = _known(estimator)
+    if known is not None:  # GTSAM's Huber and Cauchy weights, vectorised
+        name, k = known
+        a = np.abs(e)
+        if name == "huber":
+            return np.sqrt(np.where(a <= k, 1.0, k / np.where(a > 0, a, 1.0)))
+        return np.sqrt(k * k / (k * k + e * e))
     return np.sqrt(np.array([estimator.weight(float(x)) for x in e.ravel()]).reshape(e.shape))
 
 
@@ -141,6 +160,13 @@ def robust_cost(estimator, norms) -> float:
     e = np.asarray(norms, float)
     if estimator is None:
         return float(0.5 * np.sum(e**2))
+    known = _known(estimator)
+    if known is not None:  # GTSAM's Huber and Cauchy losses, vectorised
+        name, k = known
+        a = np.abs(e)
+        if name == "huber":
+            return float(np.sum(np.where(a <= k, 0.5 * e * e, k * a - 0.5 * k * k)))
+        return float(np.sum(0.5 * k * k * np.log1p(e * e / (k * k))))
     return float(sum(estimator.loss(float(x)) for x in e.ravel()))
 
 
@@ -220,7 +246,7 @@ def observation_tests(v_w, R, *, test: str = "chi2", rank_rtol: float = 1e-8) ->
     -------
     ObservationTests
     """
-    from scipy.stats import chi2, norm
+    from scipy.stats import norm
 
     if test not in TESTS:
         raise ValueError(f"`test` must be one of {TESTS}, got {test!r}")

@@ -107,8 +107,6 @@ from typing import Any
 import gtsam
 import numpy as np
 
-import scipy.linalg
-
 from factors import LocalFrame, compensation_indices, enu_rotation
 from factors.sensors import SENSOR_KINDS, Sensor, make_sensor, partial_sigmas, sensor_class
 
@@ -123,6 +121,9 @@ from .blunders import (
     robust_sqrt_weights,
     select_rejections,
 )
+from ._block_kernels import accumulate_rays
+from .block_schur import ImageRows, ReducedSystem, inv_sym3, ray_pairs
+from .block_state import BlockDelta, BlockLayout, BlockState
 from .degeneracy import RankDeficiencyError, prior_dominated_directions, undetermined_directions
 from .refinement import BlockObservations, BlockPoints, CheckPointStats
 
@@ -869,6 +870,38 @@ class _Problem:
             C = cov_local_to_frame(self.frame, P.lon_deg[i], P.lat_deg[i], P.cov_enu_m2[i])
             self.gcp_info[int(i)] = np.linalg.inv(0.5 * (C + C.T))
         self.by_image = [np.flatnonzero(o.image == m) for m in range(M)]
+        self.layout = BlockLayout(self.cam_keys, self.cam_offsets, self.point_keys)
+        self._pairs_key, self._pairs = None, None
+        self._sensor_cache = {}
+        # the camera priors as numpy vectors (the numpy path): mean and weight 1 / sigma^2 (0 = free)
+        self.prior_mean = np.zeros(self.n_cam)
+        self.prior_w = np.zeros(self.n_cam)
+        for j, (x0, sg) in enumerate(zip(self.nominal + self.group_nominal, self.image_sigmas + self.group_sigmas)):
+            if sg is not None:
+                sl = slice(self.cam_offsets[j], self.cam_offsets[j + 1])
+                self.prior_mean[sl] = x0
+                sg = np.broadcast_to(np.asarray(sg, float), x0.shape)
+                self.prior_w[sl] = np.where(np.isfinite(sg), 1.0 / sg**2, 0.0)
+
+    def present(self, values) -> np.ndarray:
+        """(N,) bool: variable points present in ``values``."""
+        if isinstance(values, BlockState):
+            return values.present & self.layout.variable
+        return np.array([k is not None and values.exists(k) for k in self.point_keys], bool)
+
+    def state(self, values) -> BlockState:
+        """``values`` as a `BlockState` (the numpy path's parameters)."""
+        return values if isinstance(values, BlockState) else BlockState.from_values(self.layout, values, self.known_enu)
+
+    def prior_error(self, values) -> float:
+        """0.5 |whitened prior residuals|^2 of the camera and GCP priors at a `BlockState`."""
+        d = values.cam - self.prior_mean
+        err = 0.5 * float(np.sum(self.prior_w * d * d))
+        for i, info in self.gcp_info.items():
+            if values.present[i]:
+                dp = values.points[i] - self.known_enu[i]
+                err += 0.5 * float(dp @ info @ dp)
+        return err
 
     # -------------------------------------------------------------- priors
     def prior_graphs(self):
@@ -905,6 +938,8 @@ class _Problem:
         return v
 
     def point_array(self, values) -> np.ndarray:
+        if isinstance(values, BlockState):
+            return values.present_points()
         out = self.known_enu.copy()
         for i, k in enumerate(self.point_keys):
             if k is not None and values.exists(k):
@@ -922,7 +957,16 @@ class _Problem:
         if j is not None:
             io = np.array(sn.io_params, dtype=float)
             io[self.group_free[j]] = values.atVector(self.group_keys[self.group_names[j]])
-        return sn.with_params(np.asarray(values.atVector(self.image_keys[m]), float), io)
+        params = np.asarray(values.atVector(self.image_keys[m]), float)
+        # the points' refinement and the cost evaluations ask for the same parameters many times:
+        # one sensor per parameter vector (a model's derived data, e.g. rotations, built once)
+        key = params.tobytes() + (b"" if io is None else io.tobytes())
+        hit = self._sensor_cache.get(m)
+        if hit is not None and hit[0] == key:
+            return hit[1]
+        out = sn.with_params(params, io)
+        self._sensor_cache[m] = (key, out)
+        return out
 
     # ------------------------------------------------------- batch rows
     def image_rows(self, m, values, P, idx, want):
@@ -959,7 +1003,8 @@ class _Problem:
         except _ProjectionFailure:
             return np.inf
         e = np.linalg.norm(res[active] / self.sigma[active, None], axis=1)
-        return robust_cost(estimator, e) + priors.error(values)
+        prior = self.prior_error(values) if isinstance(values, BlockState) else priors.error(values)
+        return robust_cost(estimator, e) + prior
 
     def linearize(self, values, active, estimator, priors):
         """The GaussianFactorGraph of the active observations (whitened, robustly reweighted) and the priors."""
@@ -1048,7 +1093,8 @@ class _Problem:
             idx = self.by_image[m][active[self.by_image[m]] & todo[o.point[self.by_image[m]]]]
             if idx.size:
                 r = self.safe_residuals(m, values, P[o.point[idx]], idx) / self.sigma[idx, None]
-                np.add.at(c, o.point[idx], np.where(np.isfinite(r).all(axis=1), np.sum(r**2, axis=1), np.inf))
+                c += np.bincount(o.point[idx], np.where(np.isfinite(r).all(axis=1), np.sum(r**2, axis=1), np.inf),
+                                 minlength=self.n_pts)
         for i, info in self.gcp_info.items():
             d = P[i] - self.known_enu[i]
             c[i] += d @ info @ d
@@ -1071,10 +1117,10 @@ class _Problem:
                 if idx.size == 0:
                     continue
                 r, J = self.image_rows(m, values, P[o.point[idx]], idx, True)
-                w = 1.0 / self.sigma[idx] ** 2
-                Jt = np.swapaxes(J[0], -1, -2) * w[:, None, None]
-                np.add.at(U, o.point[idx], Jt @ J[0])
-                np.add.at(g, o.point[idx], np.einsum("nij,nj->ni", Jt, r))
+                s = self.sigma[idx]
+                A = J[0] / s[:, None, None]
+                accumulate_rays(A, np.zeros((idx.size, 2, 0)), np.ascontiguousarray(r / s[:, None]), o.point[idx], U, g,
+                                np.zeros((0, 0)), np.zeros(0), np.zeros((idx.size, 3, 0)))
             for i, info in self.gcp_info.items():
                 if busy[i]:
                     U[i] += info
@@ -1101,7 +1147,7 @@ class _Problem:
         """Tests with the image parameters held at ``values``: each point re-intersected by plain least
         squares from its active rays (and GCP prior), residuals and the point-only redundancy
         R_i = I - A_i U^-1 A_i^T. Used to screen the robust solution (see `triangulate`)."""
-        todo = np.array([k is not None and values.exists(k) for k in self.point_keys])
+        todo = self.present(values)
         P = self._refine_points(values, active, self.point_array(values), todo)
         res = np.full((self.n_obs, 2), np.nan)
         U = np.zeros((self.n_pts, 3, 3))
@@ -1114,12 +1160,16 @@ class _Problem:
             res[idx] = r
             A = J[0] / self.sigma[idx][:, None, None]
             A[~todo[self.obs.point[idx]]] = 0.0  # fixed points: nothing to re-fit
-            np.add.at(U, self.obs.point[idx], np.swapaxes(A, -1, -2) @ A)
+            accumulate_rays(A, np.zeros((idx.size, 2, 0)), np.zeros((idx.size, 2)), self.obs.point[idx], U,
+                            np.zeros((self.n_pts, 3)), np.zeros((0, 0)), np.zeros(0), np.zeros((idx.size, 3, 0)))
             rows.append((idx, A))
         for i, info in self.gcp_info.items():
             U[i] += info
         Uinv = np.zeros_like(U)
-        Uinv[todo] = np.linalg.inv(U[todo])
+        try:
+            Uinv[todo] = inv_sym3(U[todo])
+        except np.linalg.LinAlgError:
+            Uinv[todo] = np.linalg.inv(U[todo])
         Rb = np.full((self.n_obs, 2, 2), np.nan)
         for idx, A in rows:
             Q = A @ Uinv[self.obs.point[idx]] @ np.swapaxes(A, -1, -2)
@@ -1146,20 +1196,21 @@ class _Problem:
     def normal_blocks(self, values, active, cam_priors, estimator=None):
         """Whitened per-observation Jacobians and the Schur blocks of the normal matrix.
 
-        Returns a dict with: res (K, 2) residuals (NaN inactive); rows per image (idx, A_pt, A_cam)
-        with A_cam the (n, 2, d) block on the image's camera columns; U (N, 3, 3); W (N, 3, C);
+        Returns a dict with: res (K, 2) residuals (NaN inactive); rows, one
+        `estimation.block_schur.ImageRows` per image with active observations; U (N, 3, 3);
         N_cc (C, C); gradients gp (N, 3) and gc (C,) of the cost at ``values``; var (N,) bool for
-        variable points with observations or priors. ``estimator``: robust reweighting (IRLS).
+        variable points with observations or priors. ``estimation``: robust reweighting (IRLS).
+        Nothing of size points x camera columns is formed (`estimation.block_schur`).
         """
         P = self.point_array(values)
         res = np.full((self.n_obs, 2), np.nan)
         C = self.n_cam
         U = np.zeros((self.n_pts, 3, 3))
-        W = np.zeros((self.n_pts, 3, C))
         N = np.zeros((C, C))
         gp = np.zeros((self.n_pts, 3))
         gc = np.zeros(C)
-        rows = {}
+        rows = []
+        var_key = self.layout.variable
         for m in range(len(self.images)):
             idx = self.by_image[m][active[self.by_image[m]]]
             if idx.size == 0:
@@ -1173,20 +1224,18 @@ class _Problem:
             A_pt = f * J_pt
             A_cam = f * (J_img if J_io is None else np.concatenate([J_img, J_io], axis=-1))
             cols = self.image_cols[m]
-            N[np.ix_(cols, cols)] += np.einsum("nki,nkj->ij", A_cam, A_cam)
-            gc[cols] += np.einsum("nki,nk->i", A_cam, e)
             pts = self.obs.point[idx]
-            var = np.array([self.point_keys[p] is not None for p in pts])
-            if var.any():
-                At = np.swapaxes(A_pt[var], -1, -2)
-                np.add.at(U, pts[var], At @ A_pt[var])
-                np.add.at(gp, pts[var], np.einsum("nik,nk->ni", At, e[var]))
-                Wc = np.zeros((int(var.sum()), 3, C))
-                Wc[:, :, cols] = At @ A_cam[var]
-                np.add.at(W, pts[var], Wc)
-            A_pt[~var] = 0.0
-            rows[m] = (idx, A_pt, A_cam, var)
-        if cam_priors.size():
+            A_pt[~var_key[pts]] = 0.0
+            d = cols.size
+            N_img, g_img, Y = np.empty((d, d)), np.empty(d), np.empty((idx.size, 3, d))
+            accumulate_rays(A_pt, np.ascontiguousarray(A_cam), np.ascontiguousarray(e), pts, U, gp, N_img, g_img, Y)
+            N[np.ix_(cols, cols)] += N_img
+            gc[cols] += g_img
+            rows.append(ImageRows(m, idx, pts, cols, A_pt, A_cam, e, Y))
+        if isinstance(values, BlockState):
+            N[np.diag_indices(C)] += self.prior_w
+            gc += self.prior_w * (values.cam - self.prior_mean)
+        elif cam_priors.size():
             lin = cam_priors.linearize(values)
             have = set(lin.keys())
             present = [j for j, k in enumerate(self.cam_keys) if k in have]
@@ -1201,8 +1250,8 @@ class _Problem:
             U[i] += info
             if np.all(np.isfinite(P[i])):
                 gp[i] += info @ (P[i] - self.known_enu[i])
-        var_pts = np.array([k is not None and values.exists(k) for k in self.point_keys])
-        return {"res": res, "rows": rows, "U": U, "W": W, "N": N, "gp": gp, "gc": gc, "var": var_pts}
+        var_pts = self.present(values)
+        return {"res": res, "rows": rows, "U": U, "N": N, "gp": gp, "gc": gc, "var": var_pts}
 
     # ------------------------------------------------------------ the Schur backend
     def _split(self, cam_vec, pt_vec, var) -> gtsam.VectorValues:
@@ -1217,17 +1266,12 @@ class _Problem:
         """The Gauss-Newton system at ``values`` solved by eliminating the 3 x 3 point blocks in numpy
         (`_SchurSystem`: ``optimize()`` and ``gradientAtZero()`` as a GaussianFactorGraph offers)."""
         nb = self.normal_blocks(values, active, cam_priors, estimator)
-        S, Uinv, G = self.reduced(nb)
-        var = nb["var"]
-        g_red = nb["gc"] - np.einsum("pkc,pk->c", G[var], nb["gp"][var])
-        try:
-            cf = scipy.linalg.cho_factor(S, lower=True, check_finite=False)
-        except np.linalg.LinAlgError:
-            raise RuntimeError("Indeterminant linear system (the reduced camera system is not positive definite)")
-        dc = -scipy.linalg.cho_solve(cf, g_red, check_finite=False)
-        dp = np.zeros((self.n_pts, 3))
-        dp[var] = -(np.einsum("pij,pj->pi", Uinv[var], nb["gp"][var]) + G[var] @ dc)
-        return _SchurSystem(self._split(dc, dp, var), self._split(nb["gc"], nb["gp"], var))
+        red = self.reduced(nb, check=False)
+        dc, dp = red.solve()
+        if isinstance(values, BlockState):
+            var = nb["var"]
+            return _SchurSystem(BlockDelta(dc, dp, var), BlockDelta(nb["gc"], nb["gp"], var))
+        return _SchurSystem(self._split(dc, dp, nb["var"]), self._split(nb["gc"], nb["gp"], nb["var"]))
 
     def marginals(self, values, active, priors, cam_priors):
         """Marginal covariances at ``values``: ``gtsam.Marginals`` of the linear system, or the Schur
@@ -1236,21 +1280,27 @@ class _Problem:
             return _SchurMarginals(self, values, active, cam_priors)
         return gtsam.Marginals(self.linearize(values, active, None, priors), values)
 
-    def reduced(self, nb):
-        """S = N_cc - sum W' U^-1 W and the per-point U^-1 (RankDeficiencyError for a singular point)."""
+    def reduced(self, nb, check=True) -> ReducedSystem:
+        """The reduced camera system (`estimation.block_schur.ReducedSystem`); RankDeficiencyError
+        naming the points whose own observations do not determine them (eigenvalues of every
+        point block below 1e-12 of its largest; with ``check=False`` only when a point block's
+        Cholesky factorisation fails, as inside the iterations)."""
+        key = (np.packbits(nb["var"]).tobytes(), tuple(r.obs.tobytes() for r in nb["rows"]))
+        if self._pairs_key != key:  # the pair structure changes only with the active rays
+            self._pairs_key, self._pairs = key, ray_pairs(nb["rows"], nb["var"])
+        if not check:
+            try:
+                return ReducedSystem(nb["rows"], nb["U"], nb["gp"], nb["N"], nb["gc"], nb["var"], self._pairs)
+            except np.linalg.LinAlgError:
+                pass
         var = np.flatnonzero(nb["var"])
-        U = nb["U"][var]
-        w = np.linalg.eigvalsh(U)
+        w = np.linalg.eigvalsh(nb["U"][var])
         bad = w[:, 0] <= 1e-12 * np.maximum(w[:, -1], np.finfo(float).tiny)
         if bad.any():
             ids = [self.block.points.ids[i] for i in var[bad][:10]]
             raise RankDeficiencyError(f"the observations do not determine the ground points {ids} "
                                       "(rays parallel, or too few)", [])
-        Uinv = np.zeros_like(nb["U"])
-        Uinv[var] = np.linalg.inv(U)
-        G = Uinv @ nb["W"]  # (N, 3, C): U^-1 W
-        S = nb["N"] - np.einsum("pki,pkj->ij", nb["W"][var], G[var])
-        return 0.5 * (S + S.T), Uinv, G
+        return ReducedSystem(nb["rows"], nb["U"], nb["gp"], nb["N"], nb["gc"], nb["var"], self._pairs)
 
     def check_determined(self, values, active, cam_priors, rank_rtol):
         """RankDeficiencyError naming the combinations of image parameters the block leaves undetermined.
@@ -1262,7 +1312,7 @@ class _Problem:
         S_ii itself would amplify the rounding and hide it.
         """
         nb = self.normal_blocks(values, active, cam_priors)
-        S, _, _ = self.reduced(nb)
+        S = self.reduced(nb).S
         dN = np.sqrt(np.clip(np.diag(nb["N"]), 0.0, None))
         scales = np.where(dN > 0, 1.0 / np.where(dN > 0, dN, 1.0), 1.0)
         dirs = undetermined_directions(S, self.cam_names, rel_tol=rank_rtol, scales=scales)
@@ -1275,27 +1325,15 @@ class _Problem:
     def statistics(self, values, active, cam_priors, test, rank_rtol_test):
         """Residuals, redundancy blocks and tests of the active observations at ``values``.
 
-        The covariance of the parameters an observation involves (its point p, its image's
-        columns c) from the Schur complement S of the point blocks: Sigma_cc = S^-1,
+        Each observation's redundancy from the covariance of its own point p and its image's
+        columns c (`estimation.block_schur.ReducedSystem.redundancy_blocks`): Sigma_cc = S^-1,
         Sigma_pc = -U_p^-1 W_p Sigma_cc, Sigma_pp = U_p^-1 + U_p^-1 W_p Sigma_cc W_p' U_p^-1.
         """
         nb = self.normal_blocks(values, active, cam_priors)
-        S, Uinv, G = self.reduced(nb)
-        Scc = np.linalg.inv(S)
-        Scc = 0.5 * (Scc + Scc.T)
+        red = self.reduced(nb)
         Rb = np.full((self.n_obs, 2, 2), np.nan)
-        for m, (idx, A_pt, A_cam, _) in nb["rows"].items():
-            cols = self.image_cols[m]
-            Gp = G[self.obs.point[idx]]  # (n, 3, C); zero for fixed points (and A_pt is zero there)
-            S_pc = -(Gp @ Scc[:, cols])  # (n, 3, d)
-            S_pp = Uinv[self.obs.point[idx]] + Gp @ Scc @ np.swapaxes(Gp, -1, -2)
-            d = cols.size
-            cov = np.empty((idx.size, 3 + d, 3 + d))
-            cov[:, :3, :3] = S_pp
-            cov[:, :3, 3:] = S_pc
-            cov[:, 3:, :3] = np.swapaxes(S_pc, -1, -2)
-            cov[:, 3:, 3:] = Scc[np.ix_(cols, cols)]
-            Rb[idx] = redundancy_blocks(np.concatenate([A_pt, A_cam], axis=-1), cov)
+        for r, R in zip(nb["rows"], red.redundancy_blocks(redundancy_blocks)):
+            Rb[r.obs] = R
         act = np.flatnonzero(active)
         vw = nb["res"] / self.sigma[:, None]
         tests = observation_tests(vw[act], Rb[act], test=test, rank_rtol=rank_rtol_test)
@@ -1319,14 +1357,17 @@ class _SchurMarginals:
     """Covariances from the Schur complement of the point blocks, with ``gtsam.Marginals``' methods.
 
     Sigma_cc = S^-1 (image and IO parameters), Sigma_pc = -U_p^-1 W_p Sigma_cc,
-    Sigma_pq = delta_pq U_p^-1 + U_p^-1 W_p Sigma_cc W_q' U_q^-1 (points in the frame's axes).
+    Sigma_pq = delta_pq U_p^-1 + U_p^-1 W_p Sigma_cc W_q' U_q^-1 (points in the frame's axes);
+    every point's own 3 x 3 in one pass (`point_covariances`).
     """
 
     def __init__(self, prob, values, active, cam_priors):
         nb = prob.normal_blocks(values, active, cam_priors)
-        S, self.Uinv, self.G = prob.reduced(nb)
-        self.Scc = np.linalg.inv(S)
-        self.Scc = 0.5 * (self.Scc + self.Scc.T)
+        self.red = prob.reduced(nb)
+        self.Scc = self.red.Scc
+        self.Uinv = self.red.Uinv
+        self._gains = {}
+        self._point_covs = None
         self.where = {}
         for j, k in enumerate(prob.cam_keys):
             self.where[k] = ("c", np.arange(prob.cam_offsets[j], prob.cam_offsets[j + 1]))
@@ -1334,16 +1375,28 @@ class _SchurMarginals:
             if k is not None and nb["var"][i]:
                 self.where[k] = ("p", i)
 
+    def _gain(self, p):
+        if p not in self._gains:
+            self._gains[p] = self.red.point_gains(p)
+        return self._gains[p]
+
+    def point_covariances(self) -> np.ndarray:
+        """(N, 3, 3) covariance of every point in the frame's axes (zero for fixed points)."""
+        if self._point_covs is None:
+            self._point_covs = self.red.point_covariances()
+        return self._point_covs
+
     def at(self, ka, kb):
         (ta, a), (tb, b) = self.where[ka], self.where[kb]
         if ta == "c" and tb == "c":
             return self.Scc[np.ix_(a, b)]
         if ta == "p" and tb == "c":
-            return -self.G[a] @ self.Scc[:, b]
+            return -self._gain(a) @ self.Scc[:, b]
         if ta == "c" and tb == "p":
             return self.at(kb, ka).T
-        C = self.G[a] @ self.Scc @ self.G[b].T
-        return C + self.Uinv[a] if a == b else C
+        if a == b:
+            return self.point_covariances()[a]
+        return self._gain(a) @ self.Scc @ self._gain(b).T
 
     def jointMarginalCovariance(self, keys):  # noqa: N802 (GTSAM's name)
         return self
@@ -1393,7 +1446,16 @@ def _keys(prob):
     return BlockKeys(prob.image_keys, dict(prob.group_keys), prob.point_keys)
 
 
-def _initial_values(prob, active):
+def _initial_values(prob, active, as_state=False):
+    if as_state:  # the numpy path: a BlockState, no gtsam.Values
+        cam = np.concatenate(prob.nominal + prob.group_nominal) if prob.n_cam else np.zeros(0)
+        st = BlockState(prob.layout, cam, prob.known_enu.copy(), np.zeros(prob.n_pts, bool))
+        P = prob.initial_points(st, active)
+        var = prob.layout.variable
+        gcp = prob.block.points.role == "gcp"
+        st.points[var & ~gcp] = P[var & ~gcp]
+        st.present[:] = var
+        return st
     values = prob.nominal_values()
     P = prob.initial_points(values, active)
     for i, k in enumerate(prob.point_keys):
@@ -1751,6 +1813,7 @@ def triangulate(
     max_iter: int = 50,
     step_tol: float = 1e-6,
     robust_rel_tol: float = 1e-6,
+    robust_step_tol: float = 1.0,
     robust_max_iter: int = 25,
     margin_rows: float = 50.0,
     rank_rtol: float = 1e-10,
@@ -1759,6 +1822,7 @@ def triangulate(
     backend: str = "gtsam",
     refit: bool = True,
     numba_threads: int | None = 1,
+    blas_threads: int | None = 1,
 ) -> TriangulationResult:
     """Adjust a multi-sensor block with blunder detection.
 
@@ -1792,10 +1856,11 @@ def triangulate(
         solve), which also sets a floor of ~1e-8 on the step length: the
         default leaves a margin above it. Convergence being quadratic, the
         step after one of 1e-6 would be ~1e-12 plus that noise.
-    robust_rel_tol, robust_max_iter : float, int
+    robust_rel_tol, robust_step_tol, robust_max_iter : float, float, int
         The robust stage converges when its cost decreases by less than
-        ``robust_rel_tol`` x cost in a step, or stops at ``robust_max_iter``
-        iterations: it is
+        ``robust_rel_tol`` x cost in a step, or when a full step moves every
+        parameter by less than ``robust_step_tol`` of its (reweighted)
+        standard deviation, or stops at ``robust_max_iter`` iterations: it is
         iteratively reweighted least squares, linearly convergent, and only
         has to reach the basin (its solution is screened, then refined by
         the plain rounds).
@@ -1828,6 +1893,12 @@ def triangulate(
         points), where starting threads costs more than it saves: 150 points
         took 12 us on one thread and 9 ms on two on a loaded 2-core machine.
         None keeps numba's setting.
+    blas_threads : int or None
+        Threads of the BLAS libraries during the call (threadpoolctl),
+        restored afterwards: the reduced camera system is a few hundred
+        columns, where a second thread on a loaded 2-core machine made a
+        300 x 300 Cholesky take 0.5 s instead of milliseconds. None keeps
+        the setting.
 
     Returns
     -------
@@ -1881,16 +1952,35 @@ def triangulate(
     for name, v in (("max_rounds", max_rounds), ("max_iter", max_iter), ("robust_max_iter", robust_max_iter)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
             raise ValueError(f"`{name}` must be an integer >= 1, got {v!r}")
+    for name, v in (("robust_rel_tol", robust_rel_tol), ("robust_step_tol", robust_step_tol)):
+        if not (isinstance(v, (int, float)) and v >= 0):
+            raise ValueError(f"`{name}` must be a number >= 0, got {v!r}")
     if not (margin_rows >= 0):
         raise ValueError(f"`margin_rows` must be >= 0, got {margin_rows!r}")
     if numba_threads is not None and (isinstance(numba_threads, bool) or not isinstance(numba_threads, (int, np.integer))
                                       or numba_threads < 1):
         raise ValueError(f"`numba_threads` must be an integer >= 1 or None, got {numba_threads!r}")
+    if blas_threads is not None and (isinstance(blas_threads, bool) or not isinstance(blas_threads, (int, np.integer))
+                                     or blas_threads < 1):
+        raise ValueError(f"`blas_threads` must be an integer >= 1 or None, got {blas_threads!r}")
     est = robust_estimator(robust, robust_k) if robust is not None else None
-    with _numba_threads(numba_threads):
+    with _numba_threads(numba_threads), _blas_threads(blas_threads):
         return _triangulate(block, est, snooping_alpha, test, rejection, max_rounds, max_iter, step_tol,
-                            robust_rel_tol, robust_max_iter, margin_rows, rank_rtol, test_rank_rtol, solver, refit,
+                            (robust_rel_tol, robust_step_tol), robust_max_iter, margin_rows, rank_rtol, test_rank_rtol,
+                            solver, refit,
                             backend)
+
+
+@contextlib.contextmanager
+def _blas_threads(n):
+    if n is None:
+        yield
+        return
+    import scipy.linalg  # noqa: F401 (load scipy's BLAS before limiting it)
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=int(n), user_api="blas"):
+        yield
 
 
 @contextlib.contextmanager
@@ -1917,7 +2007,7 @@ def _triangulate(block, est, snooping_alpha, test, rejection, max_rounds, max_it
     priors.push_back(gcp_priors)
     K = prob.n_obs
     active = np.ones(K, bool)
-    values = _initial_values(prob, active)
+    values = _initial_values(prob, active, as_state=solver == "batch" and backend == "schur")
     prob.check_determined(values, active, cam_priors, rank_rtol)
 
     def adjust(values, active, estimator, tol, n_iter):
@@ -1939,7 +2029,7 @@ def _triangulate(block, est, snooping_alpha, test, rejection, max_rounds, max_it
         try:
             if estimator is None:
                 return _gauss_newton(lin, cost, values, step_tol=tol, max_iter=n_iter)
-            return _gauss_newton(lin, cost, values, rel_tol=tol, max_iter=n_iter)
+            return _gauss_newton(lin, cost, values, rel_tol=tol[0], step_tol=tol[1], max_iter=n_iter)
         except RuntimeError as exc:
             if "ndeterminant" not in str(exc):  # not GTSAM's IndeterminantLinearSystemException
                 raise
@@ -1951,12 +2041,15 @@ def _triangulate(block, est, snooping_alpha, test, rejection, max_rounds, max_it
     rounds, clean = 0, False
     stage = "robust" if est is not None else "plain"
     P_ids, I_ids = block.points.ids, [im.id for im in block.images]
+    screen_again = False  # a screening round after rejections: image parameters held, no re-adjustment
     while True:
         robust_now = stage == "robust"
-        values, it, converged = adjust(values, active, est if robust_now else None,
-                                       robust_rel_tol if robust_now else step_tol,
-                                       robust_max_iter if robust_now else max_iter)
-        iterations += it
+        if not screen_again:
+            values, it, converged = adjust(values, active, est if robust_now else None,
+                                           robust_rel_tol if robust_now else step_tol,
+                                           robust_max_iter if robust_now else max_iter)
+            iterations += it
+        screen_again = False
         rounds += 1
         if robust_now:
             res, Rb, act, tests = prob.local_statistics(values, active, test, test_rank_rtol)
@@ -1984,6 +2077,7 @@ def _triangulate(block, est, snooping_alpha, test, rejection, max_rounds, max_it
                 statistic=float(tests.statistic[j]), dof=int(tests.dof[j]), p_value=float(tests.p_value[j]),
                 redundancy=float(tests.redundancy[j]), round=rounds, stage=stage))
             active[i] = False
+        screen_again = robust_now
         # tie and check points left with fewer than two rays are no longer determined
         n_rays = np.bincount(block.observations.point[active], minlength=prob.n_pts)
         for p in np.flatnonzero((n_rays < 2) & (block.points.role != "gcp")):
@@ -2065,10 +2159,14 @@ def _result(prob, block, values, active, priors, cam_priors, res, Rb, act, tests
         lon[ok], lat[ok], h[ok] = frame.enu2geodetic(P_enu[ok])
     covs = np.full((N, 3, 3), np.nan)
     covs[prob.exact] = 0.0
-    for i, k in enumerate(prob.point_keys):
-        if k is not None and values.exists(k):
-            R = enu_rotation(lon[i], lat[i]) @ frame.rotation.T
-            covs[i] = R @ marg.marginalCovariance(k) @ R.T
+    have = prob.present(values)
+    if have.any():
+        if isinstance(marg, _SchurMarginals):
+            C_frame = marg.point_covariances()[have]
+        else:
+            C_frame = np.array([marg.marginalCovariance(prob.point_keys[i]) for i in np.flatnonzero(have)])
+        R = enu_rotation(lon[have], lat[have]) @ frame.rotation.T
+        covs[have] = R @ C_frame @ np.swapaxes(R, -1, -2)
     # --- observations
     all_res = np.full((K, 2), np.nan)
     for m in range(len(prob.images)):
@@ -2093,7 +2191,7 @@ def _result(prob, block, values, active, priors, cam_priors, res, Rb, act, tests
     used = np.flatnonzero(active)
     rms = float(np.sqrt(np.mean(all_res[used] ** 2))) if used.size else float("nan")
     # --- variance factor
-    n_unknowns = C + 3 * sum(1 for k in prob.point_keys if k is not None and values.exists(k))
+    n_unknowns = C + 3 * int(prob.present(values).sum())
     dof = 2 * used.size + prob.n_prior_rows() - n_unknowns
     vtpv = 2.0 * prob.cost(values, active, None, priors)
     vf = vtpv / dof if dof > 0 else float("nan")
@@ -2102,11 +2200,8 @@ def _result(prob, block, values, active, priors, cam_priors, res, Rb, act, tests
     check, nees_j, nees_dof, nees_p = None, float("nan"), 0, float("nan")
     if chk.size:
         known = prob.known_enu[chk]
-        err = []
-        for j, i in enumerate(chk):
-            R = enu_rotation(lon[i], lat[i]) @ frame.rotation.T
-            err.append(R @ (P_enu[i] - known[j]))
-        err = np.array(err)
+        Rs = enu_rotation(lon[chk], lat[chk]) @ frame.rotation.T
+        err = (Rs @ (P_enu[chk] - known)[..., None])[..., 0]
         cc = covs[chk]
         nees = np.einsum("ni,nij,nj->n", err, np.linalg.inv(cc), err)
         check = CheckPointStats(
@@ -2118,7 +2213,6 @@ def _result(prob, block, values, active, priors, cam_priors, res, Rb, act, tests
         jmc = marg.jointMarginalCovariance(gtsam.KeyVector(keys))
         n = len(keys)
         Cj = np.zeros((3 * n, 3 * n))
-        Rs = [enu_rotation(lon[i], lat[i]) @ frame.rotation.T for i in chk]
         for a in range(n):
             for b in range(n):
                 Cj[3 * a:3 * a + 3, 3 * b:3 * b + 3] = Rs[a] @ jmc.at(keys[a], keys[b]) @ Rs[b].T
@@ -2141,4 +2235,5 @@ def _result(prob, block, values, active, priors, cam_priors, res, Rb, act, tests
         rounds=int(rounds), clean=bool(clean), check=check, check_nees_joint=nees_j, check_nees_dof=nees_dof,
         check_nees_p_value=nees_p, rejected=tuple(rejected), dropped=tuple(dropped), message=msg,
         prior_dominated=tuple(weak),
-        keys=_keys(prob), values=values, _marginals=marg, _tangent_to_eo=T)
+        keys=_keys(prob), values=values.to_values() if isinstance(values, BlockState) else values,
+        _marginals=marg, _tangent_to_eo=T)

@@ -866,6 +866,10 @@ class FrameCamera:
         ValueError
             If ``p_m`` is not (..., 3) or not finite.
         """
+        if self._compiled_ok:
+            fast = self._project_jacobians_compiled(_as_points("p_m", p_m), want=False)
+            if fast is not None:
+                return fast
         return _project(self.io, self.local2camera(p_m), jacobians=False, tol_mm=tol_mm, max_iter=max_iter)
 
     def project_jacobians(self, p_m, *, tol_mm: float = DISTORT_TOL_MM, max_iter: int = NEWTON_MAX_ITER):
@@ -902,6 +906,14 @@ class FrameCamera:
         = J_c (dM/d angle) d.
         """
         p = _as_points("p_m", p_m)
+        if self._compiled_ok:
+            fast = self._project_jacobians_compiled(p)
+            if fast is not None:
+                return fast
+        return self._project_jacobians_numpy(p, tol_mm, max_iter)
+
+    def _project_jacobians_numpy(self, p, tol_mm=DISTORT_TOL_MM, max_iter=NEWTON_MAX_ITER):
+        """`project_jacobians` in whole-array numpy (both distortion directions; the reference)."""
         M, dMo, dMp, dMk = self._rotations
         d = p - self.position_m
         col, row, J_c, J_io = _project(self.io, d @ M.T, jacobians=True, tol_mm=tol_mm, max_iter=max_iter)
@@ -909,6 +921,43 @@ class FrameCamera:
         dp_dangles = np.stack([d @ dMo.T, d @ dMp.T, d @ dMk.T], axis=-1)  # (..., 3, 3): d p_cam / d angle
         J_eo = np.concatenate([-J_point, J_c @ dp_dangles], axis=-1)
         return col, row, J_point, J_eo, J_io
+
+    @property
+    def _compiled_ok(self) -> bool:
+        """The compiled kernel applies: "ideal_to_observed" distortion (or none)."""
+        return self.io.distortion_direction != OBSERVED_TO_IDEAL or not self.io.has_distortion
+
+    def _project_jacobians_compiled(self, p, want=True):
+        """`project_jacobians` (``want``) or `project` by the compiled kernel (`factors._frame_kernels`),
+        "ideal_to_observed" (or no distortion) only; None when a point is not in front (the numpy
+        path then raises)."""
+        shape = p.shape[:-1]
+        px, J_point, J_eo, J_io, front = self._compiled_raw(p, want)
+        if not front.all():
+            return None
+        if not want:
+            return px[:, 0].reshape(shape), px[:, 1].reshape(shape)
+        return (px[:, 0].reshape(shape), px[:, 1].reshape(shape), J_point.reshape(shape + (2, 3)),
+                J_eo.reshape(shape + (2, 6)), J_io.reshape(shape + (2, len(IO_PARAMS))))
+
+    def _compiled_raw(self, p, want):
+        """The compiled kernel on points p (..., 3): pixels (n, 2), J_point (n, 2, 3), J_eo (n, 2, 6),
+        J_io (n, 2, 8) (empty unless ``want``), in front (n,) bool; NaN where not in front."""
+        from ._frame_kernels import project_jacobians_ideal_to_observed
+
+        q = np.ascontiguousarray(p.reshape(-1, 3), dtype=float)
+        n = q.shape[0]
+        io = self.io
+        M, dMo, dMp, dMk = self._rotations
+        iov = np.array([io.f_mm, io.x0_mm, io.y0_mm, io.k1, io.k2, io.k3, io.p1, io.p2, io.pixel_size_mm,
+                        io.centre_col_px, io.centre_row_px], float)
+        px = np.empty((n, 2))
+        m = n if want else 0
+        J_point, J_eo, J_io = np.empty((m, 2, 3)), np.empty((m, 2, 6)), np.empty((m, 2, len(IO_PARAMS)))
+        project_jacobians_ideal_to_observed(q, np.asarray(self.position_m, float), np.ascontiguousarray(M),
+                                            np.ascontiguousarray(np.stack([dMo, dMp, dMk])), iov, want, px,
+                                            J_point, J_eo, J_io)
+        return px, J_point, J_eo, J_io, ~np.isnan(px[:, 0])
 
     # ----------------------------------------------------------- localisation
     def localize_ray(self, col, row, *, tol_mm: float = UNDISTORT_TOL_MM, max_iter: int = NEWTON_MAX_ITER):

@@ -62,7 +62,11 @@ def opk_matrix_derivatives(omega_rad, phi_rad, kappa_rad):
     one = np.ones_like(co)
 
     def mat(rows):
-        return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
+        out = np.empty(co.shape + (3, 3))
+        for i, r in enumerate(rows):
+            for j, x in enumerate(r):
+                out[..., i, j] = x
+        return out
 
     Mo = mat([[one, z, z], [z, co, so], [z, -so, co]])
     Mp = mat([[cp, z, -sp], [z, one, z], [sp, z, cp]])

@@ -16,6 +16,7 @@ k3 p / r^7, p1 and p2 p / r^2.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import ClassVar
 
@@ -75,9 +76,9 @@ class FrameSensor(SensorBase):
         io = self.camera.io
         return (-0.5, io.n_cols - 0.5, -0.5, io.n_rows - 0.5)
 
-    @property
+    @cached_property
     def model(self) -> FrameCamera:
-        """The camera at the current EO and IO."""
+        """The camera at the current EO and IO (built once per sensor: its rotations are reused)."""
         io = self.camera.io.with_vector(self.io_params)
         return FrameCamera(io, self.params[:3], self.params[3:])
 
@@ -97,6 +98,12 @@ class FrameSensor(SensorBase):
         cam = self.model
         n = p.shape[0]
         status = np.zeros(n, np.int64)
+        if cam._compiled_ok:  # one compiled pass; NaN (status 2) behind the camera
+            px, Jp, Je, Ji, front = cam._compiled_raw(p, jacobians)
+            status[~front] = 2
+            if not jacobians:
+                return SensorProjection(px[:, 0], px[:, 1], status)
+            return SensorProjection(px[:, 0], px[:, 1], status, Jp, Je, Ji)
         # behind the camera: camera z >= 0 (the camera looks along -z)
         front = cam.local2camera(p)[:, 2] < 0
         status[~front] = 2

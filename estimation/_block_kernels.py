@@ -1,0 +1,144 @@
+"""Compiled (numba, serial) per-ray products of the block's normal equations.
+
+Each image's rays contribute small matrix products (2 x 3 by 2 x d) that numpy's
+batched matmul evaluates at about a microsecond each, in per-matrix overhead; one
+loop here costs tens of nanoseconds per ray. Formulas: `estimation.block_schur`.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+__all__ = ["accumulate_rays", "ray_gains"]
+
+
+@numba.njit(cache=True, nogil=True)
+def accumulate_rays(A_pt, A_cam, e, pts, U, gp, N_img, g_img, Y):  # pragma: no cover (compiled)
+    """Add one image's rays to the normal equations.
+
+    A_pt (n, 2, 3), A_cam (n, 2, d), e (n, 2) whitened; pts (n,) point rows. Adds
+    A_pt' A_pt to U[pts] (N, 3, 3) and A_pt' e to gp[pts] (N, 3); sets N_img (d, d) =
+    sum A_cam' A_cam, g_img (d,) = sum A_cam' e and Y (n, 3, d) = A_pt' A_cam.
+    """
+    n = A_pt.shape[0]
+    d = A_cam.shape[2]
+    for a in range(d):
+        g_img[a] = 0.0
+        for b in range(d):
+            N_img[a, b] = 0.0
+    for i in range(n):
+        p = pts[i]
+        for r in range(3):
+            gp[p, r] += A_pt[i, 0, r] * e[i, 0] + A_pt[i, 1, r] * e[i, 1]
+            for c in range(3):
+                U[p, r, c] += A_pt[i, 0, r] * A_pt[i, 0, c] + A_pt[i, 1, r] * A_pt[i, 1, c]
+            for c in range(d):
+                Y[i, r, c] = A_pt[i, 0, r] * A_cam[i, 0, c] + A_pt[i, 1, r] * A_cam[i, 1, c]
+        for a in range(d):
+            g_img[a] += A_cam[i, 0, a] * e[i, 0] + A_cam[i, 1, a] * e[i, 1]
+            for b in range(a, d):
+                N_img[a, b] += A_cam[i, 0, a] * A_cam[i, 0, b] + A_cam[i, 1, a] * A_cam[i, 1, b]
+    for a in range(d):
+        for b in range(a + 1, d):
+            N_img[b, a] = N_img[a, b]
+
+
+@numba.njit(cache=True, nogil=True)
+def ray_gains(Uinv, pts, Y, G):  # pragma: no cover (compiled)
+    """G[i] = Uinv[pts[i]] @ Y[i]: Uinv (N, 3, 3), Y (n, 3, d) -> G (n, 3, d)."""
+    n = Y.shape[0]
+    d = Y.shape[2]
+    for i in range(n):
+        p = pts[i]
+        for r in range(3):
+            for c in range(d):
+                G[i, r, c] = Uinv[p, r, 0] * Y[i, 0, c] + Uinv[p, r, 1] * Y[i, 1, c] + Uinv[p, r, 2] * Y[i, 2, c]
+
+
+@numba.njit(cache=True, nogil=True)
+def reduce_pairs(Y, G, ray_img, cols, dims, K, L, S):  # pragma: no cover (compiled)
+    """S -= sum over ray pairs (k, l) of one point of Y_k' G_l on (cols of image(k), cols of image(l)).
+
+    Y, G (R, 3, dmax) per ray (padded); ray_img (R,); cols (M, dmax), dims (M,); K, L (P,)
+    the pairs with k <= l in the ray order of a point (each unordered pair once; for k != l
+    its transpose is added too).
+    """
+    for q in range(K.shape[0]):
+        k, l = K[q], L[q]
+        a, b = ray_img[k], ray_img[l]
+        da, db = dims[a], dims[b]
+        for i in range(da):
+            ci = cols[a, i]
+            for j in range(db):
+                v = Y[k, 0, i] * G[l, 0, j] + Y[k, 1, i] * G[l, 1, j] + Y[k, 2, i] * G[l, 2, j]
+                cj = cols[b, j]
+                S[ci, cj] -= v
+                if k != l:
+                    S[cj, ci] -= v
+
+
+@numba.njit(cache=True, nogil=True)
+def reduce_gradient(G, gp, ray_img, ray_pt, cols, dims, g):  # pragma: no cover (compiled)
+    """g[cols of image(k)] -= G_k' gp[point(k)] for every ray k."""
+    for k in range(G.shape[0]):
+        a, p = ray_img[k], ray_pt[k]
+        for i in range(dims[a]):
+            g[cols[a, i]] -= G[k, 0, i] * gp[p, 0] + G[k, 1, i] * gp[p, 1] + G[k, 2, i] * gp[p, 2]
+
+
+@numba.njit(cache=True, nogil=True)
+def back_substitute(G, dc, ray_img, ray_pt, cols, dims, out):  # pragma: no cover (compiled)
+    """out[point(k)] += G_k dc[cols of image(k)] for every ray k (out (N, 3))."""
+    for k in range(G.shape[0]):
+        a, p = ray_img[k], ray_pt[k]
+        for t in range(3):
+            acc = 0.0
+            for i in range(dims[a]):
+                acc += G[k, t, i] * dc[cols[a, i]]
+            out[p, t] += acc
+
+
+@numba.njit(cache=True, nogil=True)
+def pair_covariances(G, ray_img, ray_pt, cols, dims, K, L, Scc, cov, cross, want_cross):  # pragma: no cover
+    """Point covariances and ray cross covariances from Scc = S^-1.
+
+    cov[point] += G_k Scc[a, b] G_l' (+ its transpose for k != l), for every pair;
+    when ``want_cross``: cross (R, 3, dmax)[l] -= G_k Scc[a, b] and, k != l,
+    cross[k] -= G_l Scc[b, a] (Sigma_pc of each ray's point with its own image's columns).
+    """
+    dmax = G.shape[2]
+    H = np.empty((3, dmax))
+    for q in range(K.shape[0]):
+        k, l = K[q], L[q]
+        a, b = ray_img[k], ray_img[l]
+        da, db = dims[a], dims[b]
+        p = ray_pt[k]
+        # H = G_k Scc[a, b]  (3 x db)
+        for t in range(3):
+            for j in range(db):
+                acc = 0.0
+                cj = cols[b, j]
+                for i in range(da):
+                    acc += G[k, t, i] * Scc[cols[a, i], cj]
+                H[t, j] = acc
+        for t in range(3):
+            for u in range(3):
+                acc = 0.0
+                for j in range(db):
+                    acc += H[t, j] * G[l, u, j]
+                cov[p, t, u] += acc
+                if k != l:
+                    cov[p, u, t] += acc
+        if want_cross:
+            for t in range(3):
+                for j in range(db):
+                    cross[l, t, j] -= H[t, j]
+            if k != l:
+                for t in range(3):
+                    for i in range(da):
+                        acc = 0.0
+                        ci = cols[a, i]
+                        for j in range(db):
+                            acc += G[l, t, j] * Scc[cols[b, j], ci]
+                        cross[k, t, i] -= acc

@@ -873,6 +873,7 @@ class _Problem:
         self.layout = BlockLayout(self.cam_keys, self.cam_offsets, self.point_keys)
         self._pairs_key, self._pairs = None, None
         self._sensor_cache = {}
+        self._checked = None
         # the camera priors as numpy vectors (the numpy path): mean and weight 1 / sigma^2 (0 = free)
         self.prior_mean = np.zeros(self.n_cam)
         self.prior_w = np.zeros(self.n_cam)
@@ -1265,8 +1266,13 @@ class _Problem:
     def schur_system(self, values, active, estimator, cam_priors):
         """The Gauss-Newton system at ``values`` solved by eliminating the 3 x 3 point blocks in numpy
         (`_SchurSystem`: ``optimize()`` and ``gradientAtZero()`` as a GaussianFactorGraph offers)."""
-        nb = self.normal_blocks(values, active, cam_priors, estimator)
-        red = self.reduced(nb, check=False)
+        hit = self._checked
+        self._checked = None
+        if hit is not None and hit[0] is values and hit[1] is estimator and np.array_equal(hit[2], active):
+            nb, red = hit[3], hit[4]  # the rank check's factorisation, at the same values and weights
+        else:
+            nb = self.normal_blocks(values, active, cam_priors, estimator)
+            red = self.reduced(nb, check=False)
         dc, dp = red.solve()
         if isinstance(values, BlockState):
             var = nb["var"]
@@ -1302,7 +1308,7 @@ class _Problem:
                                       "(rays parallel, or too few)", [])
         return ReducedSystem(nb["rows"], nb["U"], nb["gp"], nb["N"], nb["gc"], nb["var"], self._pairs)
 
-    def check_determined(self, values, active, cam_priors, rank_rtol):
+    def check_determined(self, values, active, cam_priors, rank_rtol, estimator=None):
         """RankDeficiencyError naming the combinations of image parameters the block leaves undetermined.
 
         The reduced information S (points eliminated) is analysed in units of each parameter's
@@ -1310,9 +1316,13 @@ class _Problem:
         absorb entirely (S_ii at rounding level, e.g. a frame camera's position along the baseline
         of a two-image block) is then a null direction of its own, where a Jacobi scaling by
         S_ii itself would amplify the rounding and hide it.
+        ``estimator``: robust weights (positive: the same null space); the first iteration
+        of the Schur backend at the same values reuses this factorisation.
         """
-        nb = self.normal_blocks(values, active, cam_priors)
-        S = self.reduced(nb).S
+        nb = self.normal_blocks(values, active, cam_priors, estimator)
+        red = self.reduced(nb)
+        self._checked = (values, estimator, active.copy(), nb, red)
+        S = red.S
         dN = np.sqrt(np.clip(np.diag(nb["N"]), 0.0, None))
         scales = np.where(dN > 0, 1.0 / np.where(dN > 0, dN, 1.0), 1.0)
         dirs = undetermined_directions(S, self.cam_names, rel_tol=rank_rtol, scales=scales)
@@ -1819,7 +1829,7 @@ def triangulate(
     rank_rtol: float = 1e-10,
     test_rank_rtol: float = 1e-8,
     solver: str = "batch",
-    backend: str = "gtsam",
+    backend: str = "schur",
     refit: bool = True,
     numba_threads: int | None = 1,
     blas_threads: int | None = 1,
@@ -1877,12 +1887,15 @@ def triangulate(
         Linearise in vectorised numpy per image (default) or through the
         CustomFactor graph of `build_graph` (`factors.sensor_factors`; slow,
         the reference path).
-    backend : {"gtsam", "schur"}
+    backend : {"schur", "gtsam"}
         With ``solver="batch"``: the linear system of each iteration and the
-        final covariances from GTSAM (JacobianFactors eliminated, points
-        first; ``gtsam.Marginals``), or from the numpy Schur complement of
-        the 3 x 3 point blocks (dense reduced camera system; covariances by
-        the Schur formulas). The two agree to ~1e-9 relative.
+        final covariances from the numpy Schur complement of the 3 x 3 point
+        blocks (default: built from the pairs of rays of each point, dense
+        Cholesky of the reduced camera system, every covariance and
+        redundancy number from the same factorisation; `estimation.block_schur`),
+        or from GTSAM (JacobianFactors eliminated, points first;
+        ``gtsam.Marginals``; the cross-check, and slower on large blocks).
+        The two agree to ~1e-9 relative.
     refit : bool
         RPC images whose compensation does not fold exactly are re-fitted
         (`estimation.refinement.refit_compensated`) for the adjusted model.
@@ -1931,9 +1944,9 @@ def triangulate(
     Plain stage: rounds of plain least squares with the full redundancy
     (Schur complement) until no test is significant; its last adjustment is
     the result.
-    Covariances come from the final plain adjustment: ``gtsam.Marginals`` on
-    its linear system; the redundancy numbers from the Schur complement of
-    the point blocks (numpy).
+    Covariances come from the final plain adjustment (the Schur formulas, or
+    ``gtsam.Marginals`` on its linear system with ``backend="gtsam"``); the
+    redundancy numbers from the Schur complement of the point blocks (numpy).
     """
     if not isinstance(block, Block):
         raise TypeError(f"`block` must be a Block, got {type(block).__name__}")
@@ -2007,8 +2020,9 @@ def _triangulate(block, est, snooping_alpha, test, rejection, max_rounds, max_it
     priors.push_back(gcp_priors)
     K = prob.n_obs
     active = np.ones(K, bool)
-    values = _initial_values(prob, active, as_state=solver == "batch" and backend == "schur")
-    prob.check_determined(values, active, cam_priors, rank_rtol)
+    schur = solver == "batch" and backend == "schur"
+    values = _initial_values(prob, active, as_state=schur)
+    prob.check_determined(values, active, cam_priors, rank_rtol, est if schur else None)
 
     def adjust(values, active, estimator, tol, n_iter):
         if solver == "batch" and backend == "schur":

@@ -142,3 +142,79 @@ def pair_covariances(G, ray_img, ray_pt, cols, dims, K, L, Scc, cov, cross, want
                         for j in range(db):
                             acc += G[l, t, j] * Scc[cols[b, j], ci]
                         cross[k, t, i] -= acc
+
+
+@numba.njit(cache=True, nogil=True)
+def reduce_pairs_blocked(Y, G, ray_img, cols, dims, K, L, S):  # pragma: no cover (compiled)
+    """`reduce_pairs` accumulated per pair of images in contiguous blocks, then added to S once.
+
+    Same result; the scattered updates of S per ray pair become contiguous ones.
+    """
+    M = cols.shape[0]
+    dmax = Y.shape[2]
+    B = np.zeros((M, M, dmax, dmax))
+    for q in range(K.shape[0]):
+        k, l = K[q], L[q]
+        a, b = ray_img[k], ray_img[l]
+        da, db = dims[a], dims[b]
+        for i in range(da):
+            y0, y1, y2 = Y[k, 0, i], Y[k, 1, i], Y[k, 2, i]
+            for j in range(db):
+                B[a, b, i, j] += y0 * G[l, 0, j] + y1 * G[l, 1, j] + y2 * G[l, 2, j]
+        if k != l and a == b:  # a point seen twice in one image: the (l, k) term too
+            for i in range(da):
+                y0, y1, y2 = Y[l, 0, i], Y[l, 1, i], Y[l, 2, i]
+                for j in range(db):
+                    B[a, b, i, j] += y0 * G[k, 0, j] + y1 * G[k, 1, j] + y2 * G[k, 2, j]
+    for a in range(M):
+        for b in range(M):
+            da, db = dims[a], dims[b]
+            for i in range(da):
+                for j in range(db):
+                    v = B[a, b, i, j]
+                    if v != 0.0:
+                        S[cols[a, i], cols[b, j]] -= v
+                        if a != b:
+                            S[cols[b, j], cols[a, i]] -= v
+
+
+@numba.njit(cache=True, nogil=True)
+def ray_redundancy(A_pt, A_cam, rows0, ray_img, ray_pt, cols, dim, cov_pt, cross, Scc, out):  # pragma: no cover
+    """R = I - A Sigma A' (2 x 2) of the rays rows0 .. rows0 + n of one image.
+
+    A = [A_pt (2 x 3), A_cam (2 x d)]; Sigma = [[cov_pt[p], cross[k]], [cross[k]', Scc[cols, cols]]].
+    """
+    n = A_pt.shape[0]
+    a = ray_img[rows0] if n > 0 else 0
+    d = dim
+    T = np.empty((2, 3 + d))  # A Sigma
+    for i in range(n):
+        k = rows0 + i
+        p = ray_pt[k]
+        for r in range(2):
+            for c in range(3):  # point columns of A Sigma
+                acc = 0.0
+                for t in range(3):
+                    acc += A_pt[i, r, t] * cov_pt[p, t, c]
+                for t in range(d):
+                    acc += A_cam[i, r, t] * cross[k, c, t]
+                T[r, c] = acc
+            for c in range(d):  # camera columns
+                acc = 0.0
+                for t in range(3):
+                    acc += A_pt[i, r, t] * cross[k, t, c]
+                cc = cols[a, c]
+                for t in range(d):
+                    acc += A_cam[i, r, t] * Scc[cols[a, t], cc]
+                T[r, 3 + c] = acc
+        for r in range(2):
+            for s in range(2):
+                acc = 0.0
+                for c in range(3):
+                    acc += T[r, c] * A_pt[i, s, c]
+                for c in range(d):
+                    acc += T[r, 3 + c] * A_cam[i, s, c]
+                out[i, r, s] = (1.0 if r == s else 0.0) - acc
+        v = 0.5 * (out[i, 0, 1] + out[i, 1, 0])
+        out[i, 0, 1] = v
+        out[i, 1, 0] = v

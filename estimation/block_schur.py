@@ -34,7 +34,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-from ._block_kernels import back_substitute, pair_covariances, ray_gains, reduce_gradient, reduce_pairs
+from ._block_kernels import (back_substitute, pair_covariances, ray_gains, ray_redundancy, reduce_gradient,
+                             reduce_pairs_blocked)
 
 __all__ = ["ImageRows", "ReducedSystem", "inv_sym3", "ray_pairs", "scatter_add"]
 
@@ -183,7 +184,7 @@ class ReducedSystem:
         reduce_gradient(self.G, gp, self.ray_img, self.ray_pt, self.cols, self.dims, self.g_red)
         self.K, self.L = ray_pairs(rows, var) if pairs is None else pairs
         S = N_cc.copy()
-        reduce_pairs(Y, self.G, self.ray_img, self.cols, self.dims, self.K, self.L, S)
+        reduce_pairs_blocked(Y, self.G, self.ray_img, self.cols, self.dims, self.K, self.L, S)
         self.S = 0.5 * (S + S.T)
         self._Scc = None
         self._cov = None
@@ -237,19 +238,18 @@ class ReducedSystem:
             out.append((cov[r.points], cross[sl, :, :self.dims[a]]))
         return out
 
-    def redundancy_blocks(self, redundancy_fn) -> list[np.ndarray]:
-        """Per image: the (n, 2, 2) redundancy blocks of its rays (``redundancy_fn(A, cov)`` of
-        `estimation.blunders.redundancy_blocks`), each from its own point and image columns."""
+    def redundancy_blocks(self) -> list[np.ndarray]:
+        """Per image: the (n, 2, 2) redundancy blocks R = I - A Sigma A' of its rays (as
+        `estimation.blunders.redundancy_blocks`), each from the covariance of its own point and
+        image columns (compiled, `estimation._block_kernels.ray_redundancy`)."""
+        cov, cross = self._covariances()
+        Scc = np.ascontiguousarray(self.Scc)
         out = []
-        Scc = self.Scc
-        for r, (S_pp, S_pc) in zip(self.rows, self.ray_covariances()):
-            d = r.cols.size
-            cov = np.empty((r.obs.size, 3 + d, 3 + d))
-            cov[:, :3, :3] = S_pp
-            cov[:, :3, 3:] = S_pc
-            cov[:, 3:, :3] = np.swapaxes(S_pc, -1, -2)
-            cov[:, 3:, 3:] = Scc[np.ix_(r.cols, r.cols)]
-            out.append(redundancy_fn(np.concatenate([r.A_pt, r.A_cam], axis=-1), cov))
+        for a, r in enumerate(self.rows):
+            R = np.empty((r.obs.size, 2, 2))
+            ray_redundancy(np.ascontiguousarray(r.A_pt), np.ascontiguousarray(r.A_cam), int(self.offsets[a]),
+                           self.ray_img, self.ray_pt, self.cols, int(self.dims[a]), cov, cross, Scc, R)
+            out.append(R)
         return out
 
     def point_gains(self, p: int) -> np.ndarray:

@@ -115,7 +115,6 @@ from .blunders import (
     TESTS,
     RejectedObservation,
     observation_tests,
-    redundancy_blocks,
     robust_cost,
     robust_estimator,
     robust_sqrt_weights,
@@ -873,7 +872,8 @@ class _Problem:
         self.layout = BlockLayout(self.cam_keys, self.cam_offsets, self.point_keys)
         self._pairs_key, self._pairs = None, None
         self._sensor_cache = {}
-        self._checked = None
+        self._checked = self._linearized = None
+        self._stats = None
         # the camera priors as numpy vectors (the numpy path): mean and weight 1 / sigma^2 (0 = free)
         self.prior_mean = np.zeros(self.n_cam)
         self.prior_w = np.zeros(self.n_cam)
@@ -1006,6 +1006,18 @@ class _Problem:
         e = np.linalg.norm(res[active] / self.sigma[active, None], axis=1)
         prior = self.prior_error(values) if isinstance(values, BlockState) else priors.error(values)
         return robust_cost(estimator, e) + prior
+
+    def cost_linearized(self, values, active, estimator, cam_priors):
+        """`cost` at a `BlockState` from a full linearisation, kept for the next `schur_system` at the
+        same values (Gauss-Newton evaluates every trial's cost and then linearises at it)."""
+        try:
+            nb = self.normal_blocks(values, active, cam_priors, estimator)
+        except _ProjectionFailure:
+            return np.inf
+        self._linearized = (values, estimator, active.copy(), nb)
+        res = nb["res"]
+        e = np.linalg.norm(res[active] / self.sigma[active, None], axis=1)
+        return robust_cost(estimator, e) + self.prior_error(values)
 
     def linearize(self, values, active, estimator, priors):
         """The GaussianFactorGraph of the active observations (whitened, robustly reweighted) and the priors."""
@@ -1266,12 +1278,16 @@ class _Problem:
     def schur_system(self, values, active, estimator, cam_priors):
         """The Gauss-Newton system at ``values`` solved by eliminating the 3 x 3 point blocks in numpy
         (`_SchurSystem`: ``optimize()`` and ``gradientAtZero()`` as a GaussianFactorGraph offers)."""
-        hit = self._checked
-        self._checked = None
-        if hit is not None and hit[0] is values and hit[1] is estimator and np.array_equal(hit[2], active):
+        hit, lin = self._checked, self._linearized
+        self._checked = self._linearized = None
+
+        def same(h):
+            return h is not None and h[0] is values and h[1] is estimator and np.array_equal(h[2], active)
+
+        if same(hit):
             nb, red = hit[3], hit[4]  # the rank check's factorisation, at the same values and weights
         else:
-            nb = self.normal_blocks(values, active, cam_priors, estimator)
+            nb = lin[3] if same(lin) else self.normal_blocks(values, active, cam_priors, estimator)
             red = self.reduced(nb, check=False)
         dc, dp = red.solve()
         if isinstance(values, BlockState):
@@ -1342,8 +1358,9 @@ class _Problem:
         nb = self.normal_blocks(values, active, cam_priors)
         red = self.reduced(nb)
         Rb = np.full((self.n_obs, 2, 2), np.nan)
-        for r, R in zip(nb["rows"], red.redundancy_blocks(redundancy_blocks)):
+        for r, R in zip(nb["rows"], red.redundancy_blocks()):
             Rb[r.obs] = R
+        self._stats = (values, active.copy(), nb, red)  # the final covariances reuse it
         act = np.flatnonzero(active)
         vw = nb["res"] / self.sigma[:, None]
         tests = observation_tests(vw[act], Rb[act], test=test, rank_rtol=rank_rtol_test)
@@ -1372,8 +1389,12 @@ class _SchurMarginals:
     """
 
     def __init__(self, prob, values, active, cam_priors):
-        nb = prob.normal_blocks(values, active, cam_priors)
-        self.red = prob.reduced(nb)
+        st = prob._stats
+        if st is not None and st[0] is values and np.array_equal(st[1], active):
+            nb, self.red = st[2], st[3]  # the last statistics' factorisation, at these values
+        else:
+            nb = prob.normal_blocks(values, active, cam_priors)
+            self.red = prob.reduced(nb)
         self.Scc = self.red.Scc
         self.Uinv = self.red.Uinv
         self._gains = {}
@@ -1766,17 +1787,22 @@ class TriangulationResult:
 
 # ================================================================ the adjustment
 def _gauss_newton(lin_fn, cost_fn, values, *, max_iter, rel_tol=0.0, step_tol=0.0, max_halvings=30,
-                  quadratic_sigma=1e-3):
+                  quadratic_sigma=1e-3, predict=False):
     """Gauss-Newton with step halving on callables; returns (values, iterations, converged).
 
     Converged when the Gauss-Newton step is shorter than ``step_tol`` in the metric of the
     normal matrix, sqrt(delta' N delta) (twice the decrease the linear model predicts), which bounds every parameter's move by ``step_tol`` of its standard deviation
     (|delta_i| <= sigma_i sqrt(delta' N delta)); or when the cost decreases by less than
     ``rel_tol`` x cost; or when no step length decreases it (the minimum to float precision).
+    ``predict`` (plain least squares, quadratically convergent): also converged when the next
+    step predicted from the last two, s_k^3 / s_(k-1)^2, is below ``step_tol`` while both are
+    in the quadratic regime (s_(k-1) <= 0.1; saves the last iteration, whose step would be
+    that small).
     """
     err = cost_fn(values)
     if not np.isfinite(err):
         raise ValueError("the initial values cannot be evaluated (points outside an image or behind a camera)")
+    prev = None
     for it in range(1, int(max_iter) + 1):
         lin = lin_fn(values)
         delta = lin.optimize()
@@ -1798,6 +1824,10 @@ def _gauss_newton(lin_fn, cost_fn, values, *, max_iter, rel_tol=0.0, step_tol=0.
         values, err = trial, new
         if step == 1.0 and step_sigma <= step_tol:
             return values, it, True
+        if (predict and step == 1.0 and prev is not None and prev <= 1e-1 and step_sigma < prev
+                and step_sigma**3 <= step_tol * prev**2):
+            return values, it, True
+        prev = step_sigma if step == 1.0 else None
         if rel_tol > 0 and dec <= rel_tol * max(err, np.finfo(float).tiny):
             return values, it, True
     return values, int(max_iter), False
@@ -2027,7 +2057,7 @@ def _triangulate(block, est, snooping_alpha, test, rejection, max_rounds, max_it
     def adjust(values, active, estimator, tol, n_iter):
         if solver == "batch" and backend == "schur":
             lin = lambda v: prob.schur_system(v, active, estimator, cam_priors)  # noqa: E731
-            cost = lambda v: prob.cost(v, active, estimator, priors)  # noqa: E731
+            cost = lambda v: prob.cost_linearized(v, active, estimator, cam_priors)  # noqa: E731
         elif solver == "batch":
             lin = lambda v: prob.linearize(v, active, estimator, priors)  # noqa: E731
             cost = lambda v: prob.cost(v, active, estimator, priors)  # noqa: E731
@@ -2042,7 +2072,7 @@ def _triangulate(block, est, snooping_alpha, test, rejection, max_rounds, max_it
                     return np.inf
         try:
             if estimator is None:
-                return _gauss_newton(lin, cost, values, step_tol=tol, max_iter=n_iter)
+                return _gauss_newton(lin, cost, values, step_tol=tol, max_iter=n_iter, predict=True)
             return _gauss_newton(lin, cost, values, rel_tol=tol[0], step_tol=tol[1], max_iter=n_iter)
         except RuntimeError as exc:
             if "ndeterminant" not in str(exc):  # not GTSAM's IndeterminantLinearSystemException

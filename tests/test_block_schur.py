@@ -107,3 +107,19 @@ def test_closed_form_inverse_and_scatter():
     ref = np.zeros((7, 2, 3))
     np.add.at(ref, idx, v)
     np.testing.assert_allclose(scatter_add(idx, v, 7), ref, rtol=1e-13, atol=1e-13)
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_redundancy_blocks_equal_the_dense_formula(seed):
+    """R_k = I - A_k Sigma A_k' with Sigma the dense inverse normal matrix (rows of ray k)."""
+    red, H, g, rows, n_pts, var = _random_block(seed)
+    keep = np.r_[np.repeat(var, 3), np.ones(H.shape[0] - 3 * n_pts, bool)]
+    Cov = np.linalg.inv(H[np.ix_(keep, keep)])
+    nv = 3 * int(var.sum())
+    where = np.cumsum(var) - 1
+    for r, R in zip(rows, red.redundancy_blocks()):
+        for j, p in enumerate(r.points):
+            idx = np.r_[np.arange(3 * where[p], 3 * where[p] + 3) if var[p] else np.zeros(0, int), nv + r.cols]
+            A = np.concatenate([r.A_pt[j] if var[p] else np.zeros((2, 0)), r.A_cam[j]], axis=1)
+            ref = np.eye(2) - A @ Cov[np.ix_(idx, idx)] @ A.T
+            np.testing.assert_allclose(R[j], 0.5 * (ref + ref.T), rtol=1e-9, atol=1e-11)

@@ -12,7 +12,9 @@ attitude             ``opk_rad`` = (omega, phi, kappa) radians,
                      M = M_kappa M_phi M_omega (`factors.rotations`)
 camera frame         p_cam = M (X - Xs), metres; x right, y up (in the
                      image), z towards the viewer: points in front of the
-                     camera have p_cam z < 0. M.T is GTSAM's world_R_camera
+                     camera have p_cam z < 0. M.T is the rotation of a
+                     ``gtsam.Pose3`` in these axes (``transformTo``); a GTSAM
+                     camera (y down, z forward) needs M.T @ diag(1, -1, -1)
 image mm             (x_mm, y_mm) in the focal plane, millimetres from the
                      image centre, x right, y up
 pixels               (col, row), col right, row down; (0, 0) is the centre of
@@ -821,7 +823,10 @@ class FrameCamera:
 
     @property
     def image_R_local(self) -> np.ndarray:
-        """M (3, 3): rotates local-frame vectors into the camera frame; M.T is GTSAM's world_R_camera."""
+        """M (3, 3): rotates local-frame vectors into the camera frame (x right, y up, z to the viewer).
+
+        M.T is a ``gtsam.Pose3`` rotation in these axes; a GTSAM camera (y down, z forward)
+        needs M.T @ diag(1, -1, -1)."""
         return self._rotations[0]
 
     def eo_vector(self) -> np.ndarray:

@@ -16,8 +16,9 @@ x - x0 = -f p_img[0] / p_img[2], y - y0 = -f p_img[1] / p_img[2]. Image space
 axes: x right, y up (in the image), z towards the viewer, so a camera with
 omega = phi = kappa = 0 looks straight down (-Z) with x east and y north.
 ``M`` has rows a1, a2, a3 (the a_ij of the collinearity equations). The
-corresponding GTSAM pose rotation (camera axes in the world, world_R_camera) is
-``M.T``.
+rotation of the camera axes in the world (world_R_camera, as in ``gtsam.Pose3``)
+is ``M.T``; a GTSAM camera, whose axes are x right, y down, z forward, needs
+``M.T @ diag(1, -1, -1)``.
 
 Angles are radians.
 """

@@ -14,6 +14,11 @@ many points at once, for any model that supplies g:
 
 Status codes (shared by `factors.pushbroom` and `factors.orbit`): 0 ok, 1 no
 line in the window sees the point, 2 behind the sensor, 3 not converged.
+
+`factors._pushbroom_kernels` runs the same algorithm compiled, one point per
+loop body, for the pushbroom camera (this vectorised version stays its
+reference in the tests, and the solver of models that supply g as numpy
+callables, such as `factors.orbit`): keep the two in step.
 """
 
 from __future__ import annotations
@@ -119,7 +124,9 @@ def _safeguarded_newton(rate, X, a, b, ga, tol_t, max_iter):
         with np.errstate(divide="ignore", invalid="ignore"):
             tn = t[act] - g / gd
         use_newton = np.isfinite(tn) & (tn > lo[act]) & (tn < hi[act]) & (np.abs(g) <= 0.5 * np.abs(dx_old[act] * gd))
-        tnew = np.where(use_newton, tn, 0.5 * (lo[act] + hi[act]))
+        # where g is exactly 0, t is the root: keep it (the bisection midpoint would be returned as
+        # converged, since g == 0 ends the iteration)
+        tnew = np.where(g == 0, t[act], np.where(use_newton, tn, 0.5 * (lo[act] + hi[act])))
         dx = np.abs(tnew - t[act])
         dx_old[act] = dx
         t[act] = tnew

@@ -67,8 +67,10 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
+from . import _pushbroom_kernels as _k
 from .line_time import solve_line_time
 from .rotations import opk_matrix, opk_matrix_derivatives
 
@@ -80,6 +82,7 @@ __all__ = [
     "PolynomialEO",
     "PushbroomCamera",
     "PushbroomProjection",
+    "PushbroomJacobians",
     "PushbroomLocalization",
     "PushbroomError",
 ]
@@ -99,6 +102,11 @@ PUSHBROOM_STATUS: dict[int, str] = {
     5: "ray points away from the plane",
 }
 """Meaning of the per-point status codes of `PushbroomCamera.project` and `.localize`."""
+
+
+PARALLEL_MIN_POINTS = 20_000
+"""Batches of at least this many points run the compiled projection on all numba threads (when there
+are more than one); smaller ones run serially: a parallel launch costs milliseconds on a loaded machine."""
 
 
 class PushbroomError(RuntimeError):
@@ -139,6 +147,31 @@ class PushbroomProjection:
     t_s: np.ndarray
     status: np.ndarray
     iterations: np.ndarray
+
+
+@dataclass(frozen=True)
+class PushbroomJacobians:
+    """Per-point outcome of `PushbroomCamera.project_jacobians` with ``full_output=True``.
+
+    Attributes
+    ----------
+    col, row, t_s, status, iterations : ndarray
+        As `PushbroomProjection` (input shape ``S``).
+    J_point, J_eo, J_io, J_line_period : ndarray
+        As the Jacobians returned by `PushbroomCamera.project_jacobians`
+        (``S + (2, 3)``, ``S + (2, 6K)``, ``S + (2, 4)``, ``S + (2,)``); NaN
+        where ``status != 0``.
+    """
+
+    col: np.ndarray
+    row: np.ndarray
+    t_s: np.ndarray
+    status: np.ndarray
+    iterations: np.ndarray
+    J_point: np.ndarray
+    J_eo: np.ndarray
+    J_io: np.ndarray
+    J_line_period: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -192,6 +225,8 @@ def _as_points(name, value) -> np.ndarray:
     p = np.asarray(value, dtype=float)
     if p.ndim < 1 or p.shape[-1] != 3:
         raise ValueError(f"`{name}` must have shape (..., 3), got {p.shape}")
+    if np.isfinite(p).all():
+        return p
     bad = ~np.all(np.isfinite(p.reshape(-1, 3)), axis=1)
     if bad.any():
         raise ValueError(f"`{name}` has non-finite points at flat indices {np.flatnonzero(bad)[:10].tolist()}")
@@ -521,8 +556,8 @@ class PushbroomCamera:
             y = io.y0_mm - io.f_mm * p[:, 1] / p[:, 2]
         return x - io.x_det_mm(y), p[:, 2]
 
-    def _solve_time(self, X, tol_px, max_iter, margin_rows, n_scan):
-        """t* (N,), status (N,), iterations (N,) for points X (N, 3)."""
+    def _window(self, tol_px, max_iter, margin_rows, n_scan):
+        """Validated solver options: (lo, hi, tol_t) seconds."""
         if not (tol_px > 0 and np.isfinite(tol_px)):
             raise ValueError(f"`tol_px` must be a positive number of lines, got {tol_px}")
         if int(max_iter) < 1:
@@ -531,10 +566,13 @@ class PushbroomCamera:
             raise ValueError(f"`margin_rows` must be a finite number >= 0, got {margin_rows}")
         if int(n_scan) < 1:
             raise ValueError(f"`n_scan` must be >= 1, got {n_scan}")
-        T = self.line_period_s
         lo = float(self.row_to_t_s(-0.5 - margin_rows))
         hi = float(self.row_to_t_s(self.n_rows - 0.5 + margin_rows))
-        tol_t = tol_px * T
+        return lo, hi, tol_px * self.line_period_s
+
+    def _solve_time(self, X, tol_px, max_iter, margin_rows, n_scan):
+        """t* (N,), status (N,), iterations (N,) for points X (N, 3): the numpy reference solve."""
+        lo, hi, tol_t = self._window(tol_px, max_iter, margin_rows, n_scan)
 
         def rate(tt, XX):
             st = self._state(tt, XX)
@@ -548,6 +586,36 @@ class PushbroomCamera:
         Xf = X.reshape(-1, 3)
         t, status, its = self._solve_time(Xf, tol_px, max_iter, margin_rows, n_scan)
         return shape, Xf, t, status, its
+
+    def _compiled(self, p_m, tol_px, max_iter, margin_rows, n_scan, jac):
+        """The compiled path (`factors._pushbroom_kernels`) for points ``p_m`` (..., 3).
+
+        Returns (shape, col, row, t, status, iterations, J_point, J_eo, J_io), flat (N, ...), with NaN
+        where ``status != 0``; the Jacobians are None unless ``jac``.
+        """
+        X = np.ascontiguousarray(_as_points("p_m", p_m), dtype=float)
+        shape = X.shape[:-1]
+        X = X.reshape(-1, 3)
+        lo, hi, tol_t = self._window(tol_px, max_iter, margin_rows, n_scan)
+        ts = np.linspace(lo, hi, int(n_scan) + 1)
+        # the reference's bisection budget, from the widest scan interval
+        n_bisect = int(np.ceil(np.log2(max(float(np.max(np.diff(ts))), tol_t) / tol_t))) + 1
+        io = self.io
+        cam = np.array([io.f_mm, io.y0_mm, io.x_offset_mm, io.curvature_per_mm, io.pixel_size_mm, io.centre_col,
+                        self.centre_row, self.line_period_s])
+        C = np.ascontiguousarray(self.eo.coeffs, dtype=float)
+        n, n_eo = X.shape[0], C.size
+        col, row, t = np.empty(n), np.empty(n), np.empty(n)
+        status, its = np.empty(n, np.int64), np.empty(n, np.int64)
+        m = n if jac else 0
+        J_point, J_eo, J_io = np.empty((m, 2, 3)), np.empty((m, 2, n_eo)), np.empty((m, 2, 4))
+        parallel = n >= PARALLEL_MIN_POINTS and numba.get_num_threads() > 1
+        kernel = _k.project_kernel_parallel if parallel else _k.project_kernel
+        kernel(X, C, cam, lo, hi, tol_t, int(max_iter), ts, n_bisect, bool(jac), col, row, t, status, its,
+               J_point, J_eo, J_io)
+        if not jac:
+            J_point = J_eo = J_io = None
+        return shape, col, row, t, status, its, J_point, J_eo, J_io
 
     @staticmethod
     def _raise_failed(status, verb):
@@ -581,7 +649,9 @@ class PushbroomCamera:
         to a fallback: g and the depth p_img[2] are scanned at ``n_scan + 1``
         times over the window, and the first sign change of g in front of the
         sensor is refined by safeguarded Newton (bisection whenever a Newton
-        step leaves the bracket).
+        step leaves the bracket). This is `factors.line_time.solve_line_time`
+        run compiled point by point (`factors._pushbroom_kernels`);
+        ``_reference_project`` is the vectorised numpy path.
 
         Parameters
         ----------
@@ -625,18 +695,12 @@ class PushbroomCamera:
             (status 1 outside the time range, 2 behind the sensor, 3 not
             converged), with their flat indices.
         """
-        shape, X, t, status, its = self._solve(p_m, tol_px, max_iter, margin_rows, n_scan)
-        ok = status == 0
-        col = np.full(t.shape, np.nan)
-        if ok.any():
-            s = self._state(t[ok], X[ok])
-            col[ok] = self.io.y_mm_to_col(s.y)
-        row = self.t_s_to_row(t)
+        shape, col, row, t, status, its, *_ = self._compiled(p_m, tol_px, max_iter, margin_rows, n_scan, False)
         if full_output:
             return PushbroomProjection(
                 col.reshape(shape), row.reshape(shape), t.reshape(shape), status.reshape(shape), its.reshape(shape)
             )
-        if not ok.all():
+        if not (status == 0).all():
             self._raise_failed(status, "imaged")
         return col.reshape(shape), row.reshape(shape)
 
@@ -648,6 +712,7 @@ class PushbroomCamera:
         max_iter: int = 20,
         margin_rows: float = 0.0,
         n_scan: int = 32,
+        full_output: bool = False,
     ):
         """Ground to image and the Jacobians of (col, row).
 
@@ -657,6 +722,10 @@ class PushbroomCamera:
             Points in the local ENU frame, metres; shape ``S + (3,)``.
         tol_px, max_iter, margin_rows, n_scan
             As `project`.
+        full_output : bool
+            If False, raise `PushbroomError` when any point is not imaged. If
+            True return a `PushbroomJacobians` (status per point, NaN pixels
+            and Jacobian rows where it is not 0), in the same single solve.
 
         Returns
         -------
@@ -681,6 +750,11 @@ class PushbroomCamera:
 
         Notes
         -----
+        The solve and the Jacobians run compiled, one point per loop body
+        (`factors._pushbroom_kernels`), serially below `PARALLEL_MIN_POINTS`
+        points; ``_reference_project_jacobians`` is the vectorised numpy
+        version they are tested against.
+
         With g(t, theta) = x - x_det(y) the line condition and t* its root,
         the implicit function theorem gives
 
@@ -694,6 +768,46 @@ class PushbroomCamera:
         dp/d(omega, phi, kappa) = dM (X - Xs), each EO coefficient of power k
         scaled by t*^k.
         """
+        shape, col, row, t, status, its, J_point, J_eo, J_io = self._compiled(
+            p_m, tol_px, max_iter, margin_rows, n_scan, True
+        )
+        if not full_output and not (status == 0).all():
+            self._raise_failed(status, "imaged")
+        J_T = np.stack([np.where(status == 0, 0.0, np.nan), -t / self.line_period_s**2], axis=-1)
+        n_eo = self.eo.coeffs.size
+        out = (
+            col.reshape(shape),
+            row.reshape(shape),
+            J_point.reshape(shape + (2, 3)),
+            J_eo.reshape(shape + (2, n_eo)),
+            J_io.reshape(shape + (2, 4)),
+            J_T.reshape(shape + (2,)),
+        )
+        if full_output:
+            return PushbroomJacobians(*out[:2], t.reshape(shape), status.reshape(shape), its.reshape(shape), *out[2:])
+        return out
+
+    # ---- the numpy reference path (the implementation before the compiled kernels) ----------
+    def _reference_project(self, p_m, *, tol_px=1e-9, max_iter=20, margin_rows=0.0, n_scan=32, full_output=False):
+        """`project` by the vectorised numpy solve (`factors.line_time.solve_line_time`): the tests' and
+        benchmark's reference for the compiled path."""
+        shape, X, t, status, its = self._solve(p_m, tol_px, max_iter, margin_rows, n_scan)
+        ok = status == 0
+        col = np.full(t.shape, np.nan)
+        if ok.any():
+            s = self._state(t[ok], X[ok])
+            col[ok] = self.io.y_mm_to_col(s.y)
+        row = self.t_s_to_row(t)
+        if full_output:
+            return PushbroomProjection(
+                col.reshape(shape), row.reshape(shape), t.reshape(shape), status.reshape(shape), its.reshape(shape)
+            )
+        if not ok.all():
+            self._raise_failed(status, "imaged")
+        return col.reshape(shape), row.reshape(shape)
+
+    def _reference_project_jacobians(self, p_m, *, tol_px=1e-9, max_iter=20, margin_rows=0.0, n_scan=32):
+        """`project_jacobians` in vectorised numpy (the reference for the compiled path)."""
         shape, X, t, status, _ = self._solve(p_m, tol_px, max_iter, margin_rows, n_scan)
         if not (status == 0).all():
             self._raise_failed(status, "imaged")

@@ -367,6 +367,34 @@ def test_line_period_jacobian(scene):
     np.testing.assert_allclose(J, J_fd, rtol=FD_RTOL, atol=FD_NOISE_PX / step_s)
 
 
+@pytest.mark.parametrize("max_iter", [20, 1], ids=["newton", "fallback"])
+def test_jacobians_beyond_the_lines_in_the_margin(scene, max_iter):
+    """Points up to 40 lines beyond the first and last lines (EO extrapolated, margin 50 rows), solved by
+    Newton or, with max_iter = 1, by the fallback: all three Jacobians against central differences."""
+    name, cam = scene
+    opts = {"margin_rows": 50.0, "max_iter": max_iter}
+    rng = np.random.default_rng(12)
+    row = np.r_[rng.uniform(-40.0, -1.0, 4), rng.uniform(cam.n_rows, cam.n_rows + 40.0, 4)]
+    col = rng.uniform(0.05, 0.95, 8) * cam.io.n_cols
+    z = rng.uniform(*Z_RANGE_M.get(name, DEFAULT_Z_RANGE_M), 8)
+    X = ref_points(cam, col, row, z)
+    res = cam.project(X, full_output=True, **opts)
+    assert np.all(res.status == 0) and (max_iter > 1 or np.all(res.iterations > 1))
+    np.testing.assert_allclose(res.row, row, rtol=0, atol=3 * ATOL_PX)
+    _, _, J_p, J_eo, J_io, _ = cam.project_jacobians(X, **opts)
+    step_m = nadir_gsd_m(cam)
+    J_fd = np.stack([central_difference(lambda v: cam.project(v.reshape(1, 3), **opts), x, [step_m] * 3)[0]
+                     for x in X])
+    assert_jacobian(J_p, J_fd, [step_m] * 3)
+    steps = eo_steps(cam)
+    assert_jacobian(J_eo, central_difference(lambda v: cam.with_eo_vector(v).project(X, **opts), cam.eo.vector(),
+                                             steps), steps)
+    y_max_mm = cam.io.n_cols * cam.io.pixel_size_mm / 2
+    steps = [1e-5 * cam.io.f_mm, 1e-3, 1e-3, 1e-3 / y_max_mm**2]
+    assert_jacobian(J_io, central_difference(lambda v: cam.with_io_vector(v).project(X, **opts), cam.io.vector(),
+                                             steps), steps)
+
+
 def test_jacobian_values_match_project():
     cam = airborne()
     X = jacobian_points(cam, "airborne_cubic")

@@ -5,7 +5,8 @@ element-major: X, Y, Z in metres, omega, phi, kappa in radians, then power of
 time, units m s^-k and rad s^-k), prior mean the support file's values. IO
 (shareable by an IO group): `factors.pushbroom.IO_PARAMS`. Jacobians:
 `PushbroomCamera.project_jacobians` (implicit function theorem through the
-imaging-time solve), analytic.
+imaging-time solve), analytic, compiled; one call gives every point's status
+with the pixels and Jacobians of those imaged.
 
 Default a-priori sigmas (`prior_sigmas(position_m=10.0, angle_rad=1e-4)`):
 the k-th power coefficient of each element gets sigma / (duration / 2)^k, so
@@ -25,8 +26,8 @@ from typing import ClassVar
 import numpy as np
 
 from ..geodesy import LocalFrame
-from ..pushbroom import IO_PARAMS, PushbroomCamera, PushbroomError
-from .base import SensorBase
+from ..pushbroom import IO_PARAMS, PushbroomCamera
+from .base import SensorBase, SensorProjection
 
 __all__ = ["PushbroomSensor", "default_pushbroom_eo_sigmas"]
 
@@ -121,16 +122,14 @@ class PushbroomSensor(SensorBase):
         return np.array([t[n] for n in names], dtype=float)
 
     def _project(self, p, jacobians):
+        # one compiled solve gives every point's status and, for those imaged, pixels and Jacobians
+        # (NaN rows elsewhere), so no second pass by status is needed
         cam = self.model
-
-        def solve():
+        if not jacobians:
             pr = cam.project(p, margin_rows=self.margin_rows, full_output=True)
-            return pr.col, pr.row, np.asarray(pr.status, np.int64).reshape(-1)
-
-        def jac(sel):
-            return cam.project_jacobians(p[sel], margin_rows=self.margin_rows)[:5]
-
-        return self._project_by_status(p.shape[0], jacobians, solve, jac, PushbroomError)
+            return SensorProjection(pr.col, pr.row, np.asarray(pr.status, np.int64).reshape(-1))
+        r = cam.project_jacobians(p, margin_rows=self.margin_rows, full_output=True)
+        return SensorProjection(r.col, r.row, np.asarray(r.status, np.int64).reshape(-1), r.J_point, r.J_eo, r.J_io)
 
     def _localize_plane(self, col, row, u_m):
         res = self.model.localize(col, row, u_m, full_output=True)

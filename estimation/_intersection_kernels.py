@@ -9,18 +9,22 @@ matrices (about 5x faster than batched ``np.matmul``/``np.linalg.solve``).
 
 Packed models: ``offs`` (M, 10) and ``coef`` (4 M, 20) with image m's four
 polynomials in rows 4m .. 4m + 3 (the layouts of `factors._rpc_kernels`).
+
+`gn_step_kernel` is one loop body compiled in parallel and serially
+(`factors._rpc_kernels.SizeDispatch`): calls with fewer than 4,096
+observations (points x images), such as the last iterations on the few
+points still moving, run serially and skip the thread-pool launch.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import prange
 
-from factors._rpc_kernels import _JIT, project_with_jacobian
+from factors._rpc_kernels import SizeDispatch, project_with_jacobian
 
 
-@njit(parallel=True, **_JIT)
-def gn_step_kernel(
+def _gn_step_body(
     lon, lat, h, col, row, seen, W, offs, coef, m_lon, m_lat, active, want_details,
     dx, cov, chi2, ok, resid, rays,
 ):
@@ -122,3 +126,14 @@ def gn_step_kernel(
         dx[i, 0] = -(q00 * b0 + q01 * b1 + q02 * b2)
         dx[i, 1] = -(q01 * b0 + q11 * b1 + q12 * b2)
         dx[i, 2] = -(q02 * b0 + q12 * b1 + q22 * b2)
+
+
+def _observations(args):
+    """Batch size of a `gn_step_kernel` call: points x images (``col`` is (n, M))."""
+    return args[3].size
+
+
+# serial below ~1 ms of serial work: 420 ns per point of 2 images, about 210 ns
+# per (point, image); measurements in the `factors._rpc_kernels` docstring
+# ("Serial and parallel")
+gn_step_kernel = SizeDispatch(_gn_step_body, "gn_step_kernel", 4_096, size=_observations)

@@ -19,7 +19,8 @@ tells). Two solvers give one answer:
 
 ``solver="batch"``
     vectorised Gauss-Newton over all points at once (numpy + the compiled RPC
-    kernels), for millions of independent points;
+    kernels), for millions of independent points, taken in chunks of
+    `CHUNK_POINTS` (the same numbers, faster on millions of points);
 ``solver="gtsam"``
     one GTSAM factor graph (`factors.rpc_factor` on Point3 variables in a
     scene ENU frame), linearised and eliminated by GTSAM each iteration and
@@ -153,7 +154,8 @@ class _Problem:
     status: np.ndarray  # (N,) int, pre-solve failures
 
 
-def _prepare(models, col, row, sigma_px, cov_px2) -> _Problem:
+def _inputs(models, col, row):
+    """Checked models (tuple) and (N, M) float views of ``col``, ``row``, px."""
     if isinstance(models, RPCModel):
         raise TypeError("`models` must be a sequence of RPCModel (one per image), got a single RPCModel")
     models = tuple(models)
@@ -166,7 +168,12 @@ def _prepare(models, col, row, sigma_px, cov_px2) -> _Problem:
         col, row = col[None, :], row[None, :] if row.ndim == 1 else row
     if col.shape != row.shape or col.ndim != 2 or col.shape[1] != M:
         raise ValueError(f"`col` and `row` must both have shape (N, {M}) for {M} models, got {col.shape} and {row.shape}")
-    N = col.shape[0]
+    return models, col, row
+
+
+def _prepare(models, col, row, sigma_px, cov_px2) -> _Problem:
+    models, col, row = _inputs(models, col, row)
+    N, M = col.shape
     nan_c, nan_r = np.isnan(col), np.isnan(row)
     seen = ~nan_c & ~nan_r
     bad_meas = (nan_c ^ nan_r) | np.isinf(col) | np.isinf(row)
@@ -356,6 +363,99 @@ def _solve_gtsam(p: _Problem, idx, lon, lat, h, tol_m, max_iter):
     return lon, lat, h, np.full(n, it), np.full(n, conv), np.zeros(n, bool), cov
 
 
+def _solve_points(p: _Problem, h0_m, solver, tol_m, max_iter, min_angle_deg, domain_margin):
+    """Intersect the points of one problem (all of them, or one chunk).
+
+    Returns a dict of per-point arrays: ``lon, lat, h`` (NaN only where no
+    estimate was made), ``cov`` (n, 3, 3), ``residuals`` (n, M, 2),
+    ``iterations``, ``converged``, ``status``, ``angle``, ``chi2``, ``n_obs``; failed
+    points are not yet blanked (see `intersect`). Every point is computed
+    independently of the others, so splitting a problem into chunks does
+    not change any number.
+    """
+    N, M = p.col.shape
+    status = p.status.copy()
+    lon = np.full(N, np.nan)
+    lat = np.full(N, np.nan)
+    h = np.full(N, np.nan)
+    iters = np.zeros(N, np.int64)
+    conv = np.zeros(N, bool)
+    cov = np.full((N, 3, 3), np.nan)
+
+    idx = np.flatnonzero(status == 0)
+    lo, la, hh, has_guess = _initial_guess(p, h0_m, idx)
+    status[idx[~has_guess]] = 6
+    keep = has_guess
+    idx, lo, la, hh = idx[keep], lo[keep], la[keep], hh[keep]
+    if idx.size:
+        if solver == "batch":
+            lo, la, hh, it, cv, sing = _solve_batch(_Sub.of(p, idx), lo, la, hh, tol_m, max_iter)
+            cov_i = None
+        else:
+            lo, la, hh, it, cv, sing, cov_i = _solve_gtsam(p, idx, lo, la, hh, tol_m, max_iter)
+        status[idx[sing]] = 7
+        status[idx[~cv & ~sing]] = 1
+        lon[idx], lat[idx], h[idx], iters[idx], conv[idx] = lo, la, hh, it, cv
+
+    # final residuals, chi2, covariance (batch) and ray angles at the estimates
+    residuals = np.full((N, M, 2), np.nan)
+    chi2 = np.full(N, np.nan)
+    angle = np.full(N, np.nan)
+    fin = idx[conv[idx]] if idx.size else idx
+    if fin.size:
+        sub = _Sub.of(p, fin)
+        _, C, c2, okc, res, rays, _, _ = _gn_step(
+            sub, lon[fin].copy(), lat[fin].copy(), h[fin].copy(), np.ones(fin.size, bool), want_details=True
+        )
+        residuals[fin] = res
+        chi2[fin] = c2
+        angle[fin] = _ray_angles_deg(rays, sub.seen)
+        if solver == "batch":
+            cov[fin] = C
+            status[fin[~okc]] = 7
+        else:
+            cov[fin] = cov_i[conv[idx]]
+        status[fin[(angle[fin] < min_angle_deg) & (status[fin] == 0)]] = 3
+        if domain_margin is not None:
+            inside = np.ones(fin.size, bool)
+            for m, model in enumerate(p.models):
+                s = p.seen[fin, m]
+                inside[s] &= model.in_domain(lon[fin[s]], lat[fin[s]], h[fin[s]], margin=domain_margin)
+            status[fin[~inside & (status[fin] == 0)]] = 5
+    return dict(lon=lon, lat=lat, h=h, cov=cov, residuals=residuals, iterations=iters, converged=conv,
+                status=status, angle=angle, chi2=chi2, n_obs=p.seen.sum(axis=1))
+
+
+CHUNK_POINTS = 262_144
+"""Points per chunk of the batch solver (`intersect`, ``chunk_points``).
+
+One pass over millions of points allocates its working arrays afresh in
+every Gauss-Newton iteration (the 3x3 covariances alone are 72 bytes a
+point, 720 MB at 10 million), and the operating system maps and zeroes each
+new page on first touch: the issue measured one call on 10 million points
+1.8x slower than a loop over 250,000-point slices. In chunks, the arrays of
+an iteration stay below glibc's 32 MB ceiling for serving allocations from
+its heap (the covariances of 262,144 points take 19 MB), so after the first
+chunk their memory is reused instead of mapped and faulted in again.
+Smaller chunks pay more for their own overhead (a dozen kernel launches and
+a few hundred numpy calls each). Measured on this 2-core machine, shared
+(load average 3-5), 4 million two-image points, wall s (user, system CPU s):
+
+=========================  ==========================================
+one pass                   54.9 (27.6, 6.5), 61.5 (24.9, 7.5)
+chunks of 65,536           69.5 (28.2, 0.1)
+chunks of 131,072          49.5 (23.4, 0.3), 57.5 (25.6, 0.1)
+chunks of 262,144          50.4 (20.7, 0.3)
+loop of one-pass calls     52.8 (23.5, 0.1)
+on 250,000-point slices
+=========================  ==========================================
+
+and at 2 million points, system time 2.3-3.9 s in one pass against
+0.1-0.7 s in chunks of 65,536-262,144. ``studies.bench_intersection
+--n-large`` times one call against one pass and against the loop.
+"""
+
+
 def intersect(
     models: Sequence[RPCModel],
     col,
@@ -370,6 +470,7 @@ def intersect(
     min_angle_deg: float = 1.0,
     domain_margin: float | None = 0.1,
     allow_failures: bool = False,
+    chunk_points: int | None = None,
 ) -> IntersectionResult:
     """Intersect ground points seen in two or more RPC images.
 
@@ -407,6 +508,12 @@ def intersect(
     allow_failures : bool
         If False (default), raise `IntersectionError` when any point fails;
         if True, return them with NaN estimates and their status codes.
+    chunk_points : int, optional
+        The batch solver works through the points in chunks of this many
+        (default `CHUNK_POINTS`): the working arrays of one chunk stay small,
+        which is faster on millions of points than one pass over all of them.
+        Points are independent, so the result is the same for any chunk
+        size. The GTSAM solver takes all points at once.
 
     Returns
     -------
@@ -427,58 +534,41 @@ def intersect(
         raise ValueError(f"`max_iter` must be >= 1, got {max_iter}")
     if not min_angle_deg >= 0:
         raise ValueError(f"`min_angle_deg` must be >= 0, got {min_angle_deg}")
-    p = _prepare(models, col, row, sigma_px, cov_px2)
-    N, M = p.col.shape
-    status = p.status.copy()
-    lon = np.full(N, np.nan)
-    lat = np.full(N, np.nan)
-    h = np.full(N, np.nan)
-    iters = np.zeros(N, np.int64)
-    conv = np.zeros(N, bool)
-    cov = np.full((N, 3, 3), np.nan)
-
-    idx = np.flatnonzero(status == 0)
-    lo, la, hh, has_guess = _initial_guess(p, h0_m, idx)
-    status[idx[~has_guess]] = 6
-    keep = has_guess
-    idx, lo, la, hh = idx[keep], lo[keep], la[keep], hh[keep]
-    if idx.size:
-        if solver == "batch":
-            lo, la, hh, it, cv, sing = _solve_batch(_Sub.of(p, idx), lo, la, hh, float(tol_m), int(max_iter))
-            cov_i = None
-        else:
-            lo, la, hh, it, cv, sing, cov_i = _solve_gtsam(p, idx, lo, la, hh, float(tol_m), int(max_iter))
-        status[idx[sing]] = 7
-        status[idx[~cv & ~sing]] = 1
-        lon[idx], lat[idx], h[idx], iters[idx], conv[idx] = lo, la, hh, it, cv
-
-    # final residuals, chi2, covariance (batch) and ray angles at the estimates
-    residuals = np.full((N, M, 2), np.nan)
-    chi2 = np.full(N, np.nan)
-    angle = np.full(N, np.nan)
-    fin = idx[conv[idx]] if idx.size else idx
-    if fin.size:
-        sub = _Sub.of(p, fin)
-        _, C, c2, okc, res, rays, _, _ = _gn_step(
-            sub, lon[fin].copy(), lat[fin].copy(), h[fin].copy(), np.ones(fin.size, bool), want_details=True
+    chunk = CHUNK_POINTS if chunk_points is None else int(chunk_points)
+    if chunk < 1:
+        raise ValueError(f"`chunk_points` must be >= 1, got {chunk_points}")
+    models, col, row = _inputs(models, col, row)
+    N, M = col.shape
+    opts = (solver, float(tol_m), int(max_iter), min_angle_deg, domain_margin)
+    if solver == "gtsam" or N <= chunk:
+        out = _solve_points(_prepare(models, col, row, sigma_px, cov_px2), h0_m, *opts)
+    else:
+        # the per-point inputs as (N, ...) views, sliced per chunk; shape errors as unchunked
+        if cov_px2 is not None:
+            if sigma_px is not None:
+                raise ValueError("give `sigma_px` or `cov_px2`, not both")
+            cov_px2 = np.broadcast_to(np.asarray(cov_px2, dtype=float), (N, M, 2, 2))
+        elif sigma_px is not None:
+            sigma_px = np.broadcast_to(np.asarray(sigma_px, dtype=float), (N, M))
+        out = dict(
+            lon=np.empty(N), lat=np.empty(N), h=np.empty(N), cov=np.empty((N, 3, 3)),
+            residuals=np.empty((N, M, 2)), iterations=np.empty(N, np.int64), converged=np.empty(N, bool),
+            status=np.empty(N, np.int64), angle=np.empty(N), chi2=np.empty(N), n_obs=np.empty(N, np.int64),
         )
-        residuals[fin] = res
-        chi2[fin] = c2
-        angle[fin] = _ray_angles_deg(rays, sub.seen)
-        if solver == "batch":
-            cov[fin] = C
-            status[fin[~okc]] = 7
-        else:
-            cov[fin] = cov_i[conv[idx]]
-        status[fin[(angle[fin] < min_angle_deg) & (status[fin] == 0)]] = 3
-        if domain_margin is not None:
-            inside = np.ones(fin.size, bool)
-            for m, model in enumerate(p.models):
-                s = p.seen[fin, m]
-                inside[s] &= model.in_domain(lon[fin[s]], lat[fin[s]], h[fin[s]], margin=domain_margin)
-            status[fin[~inside & (status[fin] == 0)]] = 5
+        for a in range(0, N, chunk):
+            b = min(a + chunk, N)
+            p = _prepare(
+                models, col[a:b], row[a:b], None if sigma_px is None else sigma_px[a:b],
+                None if cov_px2 is None else cov_px2[a:b],
+            )
+            h0 = None if h0_m is None else np.broadcast_to(np.asarray(h0_m, dtype=float), (N,))[a:b]
+            part = _solve_points(p, h0, *opts)
+            for k, v in part.items():
+                out[k][a:b] = v
+    lon, lat, h, cov, residuals = out["lon"], out["lat"], out["h"], out["cov"], out["residuals"]
+    status, chi2 = out["status"], out["chi2"]
 
-    n_obs = p.seen.sum(axis=1)
+    n_obs = out["n_obs"]
     dof = 2 * n_obs - 3
     bad = status != 0
     lon[bad] = lat[bad] = h[bad] = np.nan
@@ -487,8 +577,8 @@ def intersect(
     good = ~bad & (dof > 0)
     vf = float(np.sum(chi2[good]) / np.sum(dof[good])) if good.any() else float("nan")
     result = IntersectionResult(
-        lon_deg=lon, lat_deg=lat, h_m=h, cov_enu_m2=cov, residuals_px=residuals, iterations=iters,
-        converged=conv, status=status, n_obs=n_obs, angle_deg=angle, chi2=chi2, dof=dof,
+        lon_deg=lon, lat_deg=lat, h_m=h, cov_enu_m2=cov, residuals_px=residuals, iterations=out["iterations"],
+        converged=out["converged"], status=status, n_obs=n_obs, angle_deg=out["angle"], chi2=chi2, dof=dof,
         variance_factor=vf, solver=solver,
     )
     if bad.any() and not allow_failures:

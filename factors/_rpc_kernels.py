@@ -21,12 +21,59 @@ Layout of the packed model passed to every kernel
 Status codes written by `localize_kernel` (see `factors.rpc.LOCALIZE_STATUS`):
 0 converged, 1 iteration cap reached, 2 singular Jacobian, 3 line search
 failed (no step reduced the residual), 4 non-finite value met.
+
+Serial and parallel
+-------------------
+Each public kernel (`project_kernel`, `project_jacobian_kernel`,
+`localize_first_step_kernel`, `localize_kernel`, and
+`estimation._intersection_kernels.gn_step_kernel`) is one loop body compiled
+twice by `SizeDispatch`: with ``parallel=True`` for large batches and
+serially below a size threshold, because a parallel launch on a tiny batch
+costs far more than the work (one point: 13-34 us with one numba thread,
+0.4-15 ms with two on this loaded 2-core machine; the serial kernel 2-6 us).
+The threshold is the batch size at which the serial kernel runs for about
+1 ms. Measured (2 numba threads, machine shared with other jobs, load
+average 2.6-3.6; calanques1 Pleiades RPC, points over the image and height
+range; best / mean of repeated calls, microseconds)::
+
+    kernel (serial ns/point)     n        serial best/mean   parallel best/mean
+    project (22)                 1         2.0 / 3.7          1691 / 4313
+                                 4,000     73 / 84            70 / 4466
+                                 32,000    833 / 876          3033 / 5542
+    project_jacobian (230)       1         3.9 / 4.4          9.7 / 2637
+                                 4,000     1014 / 2871        532 / 4712
+                                 16,000    7190 / 9844        8775 / 16297
+    localize_first_step (90)     1         3.4 / 5.5          10 / 7247
+                                 8,000     675 / 2256         346 / 2027
+                                 64,000    10731 / 17259      3599 / 12946
+    localize (560, perturbed     1         5.6 / 7.5          12 / 101
+     start, several steps)       2,000     1432 / 1566        2691 / 6299
+                                 8,000     6155 / 13033       3183 / 12973
+    gn_step, 2 images (420)      1         4.4 / 36           8.9 / 119
+                                 2,000     828 / 3870         433 / 4972
+                                 16,000    7899 / 17698       7982 / 13730
+
+With the other jobs keeping the cores busy, the mean parallel time was above
+the mean serial time at almost every size up to 64,000 points for project,
+project_jacobian and localize; localize_first_step and gn_step broke even
+from 8,000-16,000 points. The best times (an idle moment) show parallel
+ahead from about 300 points (2,000 for project), by at most 2x: at the
+threshold, serial loses at most about 0.5 ms. With one numba thread the two
+compilations ran at the same speed on 100,000 points (ratios 0.85-1.06).
+
+Thresholds: project 32,768 points, project_jacobian 4,096,
+localize_first_step 8,192, localize 2,048; gn_step 4,096 observations
+(points x images).
 """
 
 from __future__ import annotations
 
+import types
+
+import numba
 import numpy as np
 from numba import njit, prange
+from numba.core.compiler import Compiler
 
 _JIT = dict(cache=True, nogil=True, fastmath=False, error_model="numpy")
 
@@ -106,8 +153,7 @@ def _d_dH(c, r, L, P, H, t):
     )
 
 
-@njit(parallel=True, **_JIT)
-def project_kernel(lon, lat, h, offs, coef, den_tol, col, row, bad):
+def _project_body(lon, lat, h, offs, coef, den_tol, col, row, bad):
     """Ground (deg, deg, m) to image (col, row) px; ``bad`` flags |den| < den_tol or NaN."""
     n = lon.shape[0]
     for i in prange(n):
@@ -152,8 +198,7 @@ def project_with_jacobian(coef, r0, o, lon, lat, h):
     return o[1] + o[6] * rs, o[0] + o[5] * rl, j00, j01, j02, j10, j11, j12, dl, ds
 
 
-@njit(parallel=True, **_JIT)
-def project_jacobian_kernel(lon, lat, h, offs, coef, den_tol, col, row, jac, bad):
+def _project_jacobian_body(lon, lat, h, offs, coef, den_tol, col, row, jac, bad):
     """As `project_kernel`, plus ``jac[i]`` (2, 3): d(col, row)/d(lon_deg, lat_deg, h_m)."""
     n = lon.shape[0]
     for i in prange(n):
@@ -169,8 +214,7 @@ def project_jacobian_kernel(lon, lat, h, offs, coef, den_tol, col, row, jac, bad
         bad[i] = not (abs(dl) >= den_tol and abs(ds) >= den_tol)
 
 
-@njit(parallel=True, **_JIT)
-def localize_first_step_kernel(col, row, h, offs, coef, guess, L_out, P_out, norm_out):
+def _localize_first_step_body(col, row, h, offs, coef, guess, L_out, P_out, norm_out):
     """First guess and one full Newton step for every point, branch-free.
 
     Writes the normalised (L, P) after the step where the step reduced
@@ -226,8 +270,7 @@ def localize_first_step_kernel(col, row, h, offs, coef, guess, L_out, P_out, nor
         norm_out[i] = n1 if better else n0
 
 
-@njit(parallel=True, **_JIT)
-def localize_kernel(
+def _localize_body(
     col, row, h, offs, coef, L0, P0, tol_px, max_iter, max_halvings,
     lon, lat, resid, iters, status,
 ):
@@ -291,3 +334,106 @@ def localize_kernel(
         resid[i] = norm
         iters[i] = k
         status[i] = st
+
+
+# ------------------------------------------------------------------ dispatch
+def _renamed(fn, name):
+    """A copy of the plain function ``fn`` under ``name`` (its own numba cache files).
+
+    numba's on-disk cache keys a function by module, qualified name and
+    bytecode, not by compilation flags: the serial and the parallel
+    compilation of one body must be different function objects with
+    different names, or one would load the other's machine code.
+    """
+    g = types.FunctionType(fn.__code__, fn.__globals__, name, fn.__defaults__, fn.__closure__)
+    g.__qualname__ = name
+    g.__doc__ = fn.__doc__
+    g.__module__ = fn.__module__
+    return g
+
+
+class _NoAliasCompiler(Compiler):
+    """numba's default pipeline with the ``noalias`` flag on the kernel's arguments.
+
+    ``parallel=True`` compiles the body of a ``prange`` loop into a function
+    whose array arguments are marked ``noalias`` (numba's parfor lowering),
+    which lets LLVM vectorise it (SIMD). A plain ``njit`` of the same body
+    does not, and LLVM then gives up on loops that read many arrays (the
+    runtime overlap checks exceed its limit): `localize_first_step_kernel`
+    ran 2.5-4x slower serially than in parallel on one thread. Setting the
+    flag gives the serial compilation the same machine loop. Every kernel
+    here writes only to output arrays distinct from its inputs (the
+    contract the parallel compilation already relies on).
+    """
+
+    def define_pipelines(self):
+        self.state.flags.noalias = True
+        return super().define_pipelines()
+
+
+class SizeDispatch:
+    """One kernel body compiled twice, run serially on small batches.
+
+    ``body`` is a plain Python function whose outer loop is ``prange`` over
+    points. It is compiled with ``numba.njit(parallel=True)`` (`parallel`)
+    and with plain ``numba.njit`` (`serial`, where ``prange`` is ``range``;
+    see `_NoAliasCompiler`). The loop body is the same code and the points
+    are independent, so both give bitwise-identical results.
+
+    Calling the instance runs `serial` when the batch is smaller than
+    `serial_below` or numba runs one thread, else `parallel`. A parallel
+    launch wakes numba's thread pool: 13-34 us per call with one numba thread
+    and 0.4-15 ms with two on a loaded 2-core machine, against 2-6 us for a
+    serial kernel on one point.
+
+    Thresholds (measurements in the module docstring, "Serial and
+    parallel"): serial below the batch size at which the serial kernel runs
+    for about 1 ms. Above it the launch cost is small beside the work; below
+    it, on a loaded machine, serial was faster on average at nearly every
+    size measured (the mean two-thread launch cost 0.1-7 ms), and on an idle
+    one parallel can at most halve about 1 ms.
+
+    Parameters
+    ----------
+    body : function
+        The kernel body (not compiled).
+    name : str
+        Public name; the compilations are named ``name + "_parallel"`` and
+        ``name + "_serial"``.
+    serial_below : int
+        Size threshold, in units of ``size``.
+    size : callable, optional
+        ``size(args)`` gives the batch size from the call's arguments
+        (default: the length of the first argument, points).
+
+    Attributes
+    ----------
+    parallel, serial : numba dispatcher
+        The two compilations; call them directly to force one.
+    serial_below : int
+        Mutable, e.g. to tune or to force a path in a test.
+    """
+
+    def __init__(self, body, name: str, serial_below: int, size=None):
+        self.parallel = njit(parallel=True, **_JIT)(_renamed(body, name + "_parallel"))
+        self.serial = njit(pipeline_class=_NoAliasCompiler, **_JIT)(_renamed(body, name + "_serial"))
+        self.serial_below = int(serial_below)
+        self.size = size
+        self.__name__ = self.__qualname__ = name
+        self.__doc__ = body.__doc__
+
+    def __call__(self, *args):
+        n = args[0].shape[0] if self.size is None else self.size(args)
+        if n < self.serial_below or numba.get_num_threads() == 1:
+            return self.serial(*args)
+        return self.parallel(*args)
+
+    def __repr__(self) -> str:
+        return f"<SizeDispatch {self.__name__}: serial below {self.serial_below}>"
+
+
+# serial below ~1 ms of serial work (ns/point in the module docstring)
+project_kernel = SizeDispatch(_project_body, "project_kernel", 32_768)
+project_jacobian_kernel = SizeDispatch(_project_jacobian_body, "project_jacobian_kernel", 4_096)
+localize_first_step_kernel = SizeDispatch(_localize_first_step_body, "localize_first_step_kernel", 8_192)
+localize_kernel = SizeDispatch(_localize_body, "localize_kernel", 2_048)

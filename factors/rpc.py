@@ -395,9 +395,18 @@ def _fields_equal(a, b) -> bool:
 
 
 def _flat_inputs(*arrays):
-    b = np.broadcast_arrays(*(np.asarray(a, dtype=np.float64) for a in arrays))
-    shape = b[0].shape
-    return shape, [np.ascontiguousarray(x).reshape(-1) for x in b]
+    """The broadcast shape and flat contiguous float64 copies/views of ``arrays``.
+
+    Inputs of one shape (a single point, or arrays of equal shape: the common
+    cases) skip `np.broadcast_arrays`, about half the cost of a one-point
+    `RPCModel.project` call.
+    """
+    a = [np.asarray(x, dtype=np.float64) for x in arrays]
+    shape = a[0].shape
+    if any(x.shape != shape for x in a[1:]):
+        a = np.broadcast_arrays(*a)
+        shape = a[0].shape
+    return shape, [np.ascontiguousarray(x).reshape(-1) for x in a]
 
 
 @dataclass(frozen=True, eq=False)

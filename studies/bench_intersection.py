@@ -14,13 +14,27 @@ Jacobian, default tolerances, and its covariance from the returned Jacobian
 (inv(J'J)). BLAS is pinned to one thread (threadpoolctl); the compiled RPC
 kernels use numba's threads (2 on this machine).
 
-Run: ``python -m studies.bench_intersection [--out DIR]`` or ``pytest -m bench -s``.
+Chunking (issue 15, ``--n-large N``): `intersect` on N points in one call,
+which works through them in chunks of `estimation.intersection.CHUNK_POINTS`,
+against the previous behaviour (one pass over all points,
+``chunk_points=N``) and against a Python loop of one-pass calls on
+``--loop-chunk``-point slices (the workaround the issue measured: one pass on
+10 million points was 1.8x slower than the loop over 250,000-point chunks),
+in turn, ``--large-repeat`` times, the best of each kept.
+The N points repeat the ``--n`` simulated points (tiling keeps the scene
+build short; every point is still solved). The three results must be
+identical. Wall and process CPU (user, system) seconds and the load average
+are recorded: on a shared machine the wall time varies with the other jobs.
+
+Run: ``python -m studies.bench_intersection [--out DIR] [--n-large 10000000]`` or ``pytest -m bench -s``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import resource
 import time
 from pathlib import Path
 
@@ -113,6 +127,98 @@ def run(n=1_000_000, n_sub=300, sigma_px=0.5, seed=0):
     return res
 
 
+def _timed(fn):
+    """(result, wall s, user s, system s) of ``fn()``; CPU times of this process, all threads."""
+    r0 = resource.getrusage(resource.RUSAGE_SELF)
+    t0 = time.perf_counter()
+    out = fn()
+    wall = time.perf_counter() - t0
+    r1 = resource.getrusage(resource.RUSAGE_SELF)
+    return out, wall, r1.ru_utime - r0.ru_utime, r1.ru_stime - r0.ru_stime
+
+
+def run_chunking(n_large=10_000_000, n=1_000_000, loop_chunk=250_000, sigma_px=0.5, seed=0, repeat=1):
+    """One `intersect` call on ``n_large`` points (chunked inside) vs one unchunked pass vs a loop.
+
+    The loop calls `intersect` on ``loop_chunk``-point slices, each in one pass
+    (``chunk_points=loop_chunk``), as the issue measured it. The three run in
+    turn ``repeat`` times; the best of each is kept.
+
+    Returns a dict with ``{one_call,unchunked,loop}_{wall,user,sys}_s`` (the
+    fastest repeat by wall time), the ratios ``unchunked_over_one_call`` and
+    ``loop_over_one_call`` (wall), the load averages, and ``identical``
+    (estimates, covariances and status bit for bit equal).
+    """
+    from threadpoolctl import threadpool_limits
+
+    from estimation import intersect
+    from estimation.intersection import CHUNK_POINTS
+    from factors import read_rpc
+    from studies.scenes import rpc_scene
+
+    models = [read_rpc(RPC_DIR / f) for f in PAIR]
+    rng = np.random.default_rng(seed)
+    scene = rpc_scene(models, min(n, n_large), rng)
+    col, row = scene.noisy(sigma_px, rng)
+    reps = -(-n_large // col.shape[0])
+    col, row = np.tile(col, (reps, 1))[:n_large], np.tile(row, (reps, 1))[:n_large]
+    intersect(models, col[:10], row[:10], sigma_px=sigma_px)  # compile and warm up
+    res = {"n_large": n_large, "n_distinct": int(min(n, n_large)), "chunk_points": CHUNK_POINTS,
+           "loop_chunk": loop_chunk, "repeat": repeat, "load_before": list(os.getloadavg())}
+    fields = ("lon_deg", "lat_deg", "h_m", "cov_enu_m2", "status")
+    ways = {
+        "one_call": lambda: intersect(models, col, row, sigma_px=sigma_px),
+        "unchunked": lambda: intersect(models, col, row, sigma_px=sigma_px, chunk_points=n_large),
+        "loop": lambda: [
+            intersect(models, col[a:a + loop_chunk], row[a:a + loop_chunk], sigma_px=sigma_px,
+                      chunk_points=loop_chunk)
+            for a in range(0, n_large, loop_chunk)
+        ],
+    }
+    ref = None
+    same = True
+    with threadpool_limits(limits=1, user_api="blas"):
+        for _ in range(repeat):
+            for way, fn in ways.items():
+                r, *t = _timed(fn)
+                got = {f: np.concatenate([getattr(q, f) for q in r]) if way == "loop" else getattr(r, f)
+                       for f in fields}
+                del r
+                if ref is None:
+                    ref = got
+                else:
+                    same &= all(np.array_equal(got[f], ref[f], equal_nan=True) for f in fields)
+                del got
+                if t[0] < res.get(f"{way}_wall_s", np.inf):
+                    res.update(zip((f"{way}_wall_s", f"{way}_user_s", f"{way}_sys_s"), t))
+    res["load_after"] = list(os.getloadavg())
+    res["identical"] = bool(same)
+    res["unchunked_over_one_call"] = res["unchunked_wall_s"] / res["one_call_wall_s"]
+    res["loop_over_one_call"] = res["loop_wall_s"] / res["one_call_wall_s"]
+    return res
+
+
+def format_chunking(res) -> str:
+    la, lb = res["load_before"], res["load_after"]
+    rows = [
+        ("one call (chunks of {:,} inside)".format(res["chunk_points"]), "one_call"),
+        ("one call, one pass (previous behaviour)", "unchunked"),
+        ("loop of one-pass calls on {:,}-point slices".format(res["loop_chunk"]), "loop"),
+    ]
+    lines = [
+        f"Intersection of {res['n_large']:,} two-ray points ({res['n_distinct']:,} distinct, tiled), "
+        f"best of {res['repeat']}; "
+        f"load average {la[0]:.2f} / {la[1]:.2f} / {la[2]:.2f} before, {lb[0]:.2f} / {lb[1]:.2f} / {lb[2]:.2f} "
+        f"after; results identical: {res['identical']}",
+        "| how | wall s | user s | system s | wall / one call |",
+        "|---|---|---|---|---|",
+    ]
+    for label, k in rows:
+        lines.append(f"| {label} | {res[f'{k}_wall_s']:.1f} | {res[f'{k}_user_s']:.1f} | {res[f'{k}_sys_s']:.1f} | "
+                     f"{res[f'{k}_wall_s'] / res['one_call_wall_s']:.2f} |")
+    return "\n".join(lines)
+
+
 def format_table(res) -> str:
     return "\n".join([
         f"Intersection of {res['n']:,} two-ray points with covariances ({res['images'][0]} + {res['images'][1]}, "
@@ -135,11 +241,18 @@ def main(argv=None):
     p.add_argument("--n-sub", type=int, default=300, help="points for GTSAM and least_squares (default 300)")
     p.add_argument("--sigma-px", type=float, default=0.5, help="measurement noise, pixels (default 0.5)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--n-large", type=int, default=0,
+                   help="also time one call on this many points against one pass and a loop (default 0: skip)")
+    p.add_argument("--loop-chunk", type=int, default=250_000, help="slice size of the loop (default 250,000)")
+    p.add_argument("--large-repeat", type=int, default=1, help="repeats of the --n-large timings, best kept (default 1)")
     p.add_argument("--out", help="folder for bench_intersection.json and .md")
     a = p.parse_args(argv)
     print(f"seed {a.seed}")
     res = run(a.n, a.n_sub, a.sigma_px, a.seed)
     table = format_table(res)
+    if a.n_large:
+        res["chunking"] = run_chunking(a.n_large, a.n, a.loop_chunk, a.sigma_px, a.seed, a.large_repeat)
+        table += "\n\n" + format_chunking(res["chunking"])
     print(table)
     if a.out:
         out = Path(a.out)

@@ -166,3 +166,56 @@ def test_bad_arguments():
         intersect(models, np.zeros((1, 3)), np.zeros((1, 3)), sigma_px=0.0)
     with pytest.raises(ValueError, match="solver"):
         intersect(models, np.zeros((1, 3)), np.zeros((1, 3)), solver="lm")
+
+
+# ---------------------------------------------------------------- chunking
+def _assert_same_result(a, b):
+    for f in ("lon_deg", "lat_deg", "h_m", "cov_enu_m2", "residuals_px", "iterations", "converged", "status",
+              "n_obs", "angle_deg", "chi2", "dof"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f)
+    assert a.variance_factor == b.variance_factor or (np.isnan(a.variance_factor) and np.isnan(b.variance_factor))
+
+
+@pytest.mark.parametrize("weights", ["sigma", "cov"])
+def test_chunked_equals_one_pass(weights):
+    """Chunks of 37 points give bit for bit the result of one pass over 300 points, failures included."""
+    models = _models(TRI)
+    rng = np.random.default_rng(24)
+    scene = rpc_scene(models, 300, rng)
+    col, row = scene.noisy(SIGMA_PX, rng)
+    col[3, 1:] = row[3, 1:] = np.nan  # seen once (status 2), in the first chunk
+    col[100, 2] = np.inf  # status 4, in the third
+    col[299, 0] = np.nan  # col without row, in the last (a chunk of 4 points)
+    h0 = scene.h_m + rng.normal(0.0, 50.0, scene.h_m.size)
+    if weights == "sigma":
+        kw = dict(sigma_px=rng.uniform(0.3, 0.8, col.shape))
+    else:
+        A = rng.normal(0.0, 0.3, col.shape + (2, 2))
+        kw = dict(cov_px2=A @ np.swapaxes(A, -1, -2) + 0.1 * np.eye(2))
+    one = intersect(models, col, row, h0_m=h0, allow_failures=True, chunk_points=col.shape[0], **kw)
+    chunked = intersect(models, col, row, h0_m=h0, allow_failures=True, chunk_points=37, **kw)
+    _assert_same_result(chunked, one)
+    assert one.status[[3, 100, 299]].tolist() == [2, 4, 4] and (np.delete(one.status, [3, 100, 299]) == 0).all()
+    # the error path: the same failing points reported, with the full result attached
+    with pytest.raises(IntersectionError) as e1:
+        intersect(models, col, row, h0_m=h0, chunk_points=col.shape[0], **kw)
+    with pytest.raises(IntersectionError) as e2:
+        intersect(models, col, row, h0_m=h0, chunk_points=37, **kw)
+    assert str(e1.value) == str(e2.value)
+    assert e2.value.indices.tolist() == [3, 100, 299] and e2.value.status.tolist() == [2, 4, 4]
+    _assert_same_result(e2.value.result, one)
+
+
+def test_chunking_options_and_input_errors():
+    models = _models(TRI)
+    z = np.zeros((5, 3))
+    with pytest.raises(ValueError, match="chunk_points"):
+        intersect(models, z, z, chunk_points=0)
+    # input errors are those of one pass, whatever the chunk size
+    for chunk in (2, 5):
+        with pytest.raises(ValueError, match="not both"):
+            intersect(models, z, z, sigma_px=1.0, cov_px2=np.eye(2), chunk_points=chunk)
+        with pytest.raises(ValueError, match="sigma_px"):
+            intersect(models, z, z, sigma_px=np.r_[1.0, 1.0, -1.0], chunk_points=chunk)
+        with pytest.raises(ValueError, match="cov_px2"):
+            intersect(models, z, z, cov_px2=-np.eye(2), chunk_points=chunk)

@@ -116,6 +116,14 @@ the quaternion components over ``att_nodes`` (default 4) samples (signs
 aligned to the window's first sample), then normalised through
 ``R(p) / |p|^2`` (a rotation for any p != 0).
 
+Two implementations (``engine`` of `EphemerisModel.project` and its
+Jacobians): ``"compiled"`` (default), the numba kernels of
+`factors._ephemeris_kernels`, one point at a time in scalar code, 2-10 us
+per point; and ``"numpy"``, the vectorised `EphemerisModel._evaluate`, which
+stays the definition of F and its partials (30-150 us per point, most of it
+in temporaries). The tests hold them to 1e-9 relative (pixels) and 1e-9 of
+each Jacobian column's scale. `localize` runs the numpy code.
+
 References
 ----------
 de Venecia, K. J., Paderes, F. and Walker, A. S. (2006), "Rigorous sensor
@@ -652,6 +660,13 @@ class SupportData:
         return quaternion_matrix(self.cam_q)
 
     @cached_property
+    def _kernel_tables(self) -> tuple:
+        """(tlc_row, tlc_t_s, eph_t_s, eph_p, eph_v, att_t_s, att_q, cam) for `factors._ephemeris_kernels`."""
+        return tuple(np.array(a, dtype=np.float64, order="C") for a in (
+            self.tlc_row, self.tlc_t_s, self.eph_t_s, self.eph_p_ecef_m, self.eph_v_ecef_m_s, self.att_t_s,
+            self.att_q, self._cam_matrix))
+
+    @cached_property
     def t_centre_s(self) -> float:
         """Time of the centre line, seconds from ``epoch_utc``."""
         return float(self.line_time_s(np.array([self.centre_row]))[0][0])
@@ -726,6 +741,14 @@ class _Eval(NamedTuple):
     F_th: np.ndarray | None = None  # (P, 2, 23)
 
 
+# The local geometry of the last batch of ECEF points (`EphemerisModel._ground_from_ecef`) and its packed
+# form for the kernels: an adjustment projects the same control points at every evaluation, and their
+# geodetic coordinates, ENU axes and radii cost about half as much as a compiled Newton iteration.
+# One entry (bytes of the points, _Ground, packed or None), read-only arrays.
+_ECEF_MEMO: list = [None]
+_ECEF_MEMO_MAX_POINTS = 200_000
+
+
 def _flat(*arrays):
     b = np.broadcast_arrays(*(np.asarray(a, dtype=np.float64) for a in arrays))
     return b[0].shape, [np.ascontiguousarray(x).reshape(-1) for x in b]
@@ -736,6 +759,17 @@ def _check_finite(names, arrays):
         if not np.all(np.isfinite(a)):
             i = int(np.flatnonzero(~np.isfinite(a))[0])
             raise ValueError(f"`{name}` must be finite, got {a[i]} at flat index {i}")
+
+
+ENGINES: tuple[str, ...] = ("compiled", "numpy")
+"""Implementations of `EphemerisModel.project` and its Jacobians: the numba kernels (default) and the
+vectorised numpy reference."""
+
+
+def _engine(engine):
+    if engine not in ENGINES:
+        raise ValueError(f"`engine` must be one of {ENGINES}, got {engine!r}")
+    return engine
 
 
 def _check_solver(tol_px, max_iter):
@@ -948,7 +982,33 @@ class EphemerisModel:
         return (t >= lo) & (t <= hi)
 
     # ---- ground to image ------------------------------------------------------
-    def _project_ground(self, g: _Ground, guess, tol_px, max_iter):
+    @cached_property
+    def _kernel_model(self) -> tuple:
+        """(tab, fl): the packed model of `factors._ephemeris_kernels` (its module docstring)."""
+        from ._ephemeris_kernels import pack_model
+
+        sd = self.support
+        lo, hi = sd.time_range_s
+        sc = [sd.t_centre_s, sd.centre_col, float(sd.n_cols), sd.det_origin_x_mm, sd.det_origin_y_mm,
+              sd.det_pitch_mm, sd.principal_distance_mm, lo, hi]
+        return pack_model(sc, self.corrections, sd._kernel_tables, self.eph_nodes, self.att_nodes,
+                          self.aberration, self.light_time, self.refraction)
+
+    @staticmethod
+    def _ground_args(g: _Ground) -> np.ndarray:
+        from ._ephemeris_kernels import pack_ground
+
+        memo = _ECEF_MEMO[0]
+        if memo is not None and memo[1] is g:
+            if memo[2] is None:
+                packed = pack_ground(g.p, g.up, g.east, g.north, g.n_h, g.m_h, g.h)
+                packed.setflags(write=False)
+                _ECEF_MEMO[0] = (memo[0], g, packed)
+                return packed
+            return memo[2]
+        return pack_ground(g.p, g.up, g.east, g.north, g.n_h, g.m_h, g.h)
+
+    def _project_ground(self, g: _Ground, guess, tol_px, max_iter, engine: str = "compiled"):
         sd = self.support
         P = g.h.size
         if guess is None:
@@ -956,6 +1016,15 @@ class EphemerisModel:
             row = np.full(P, sd.centre_row)
         else:
             col, row = (np.array(x, float) for x in guess)
+        if _engine(engine) == "compiled":
+            from . import _ephemeris_kernels as _k
+
+            status = np.empty(P, np.int64)
+            its = np.empty(P, np.int64)
+            if P:
+                _k.project_kernel(col, row, self._ground_args(g), *self._kernel_model, float(tol_px),
+                                  int(max_iter), status, its)
+            return col, row, status, its
         status = np.full(P, 3, np.int64)
         its = np.zeros(P, np.int64)
         todo = np.arange(P)
@@ -1017,9 +1086,18 @@ class EphemerisModel:
         shape = p.shape[:-1]
         flat = p.reshape(-1, 3)
         _check_finite(("p_ecef",), (flat.ravel(),))
+        small = flat.shape[0] <= _ECEF_MEMO_MAX_POINTS
+        key = flat.tobytes() if small else None
+        memo = _ECEF_MEMO[0]
+        if small and memo is not None and memo[0] == key:
+            return shape, memo[1]
         lon, lat, h = ecef2geodetic(flat)
-        g = _ground(np.radians(lon), np.radians(lat), h)
-        return shape, g._replace(p=flat.copy())
+        g = _ground(np.radians(lon), np.radians(lat), h)._replace(p=flat.copy())
+        if small:
+            for a in g:
+                a.setflags(write=False)
+            _ECEF_MEMO[0] = (key, g, None)
+        return shape, g
 
     def _guess_input(self, guess, shape):
         if guess is None:
@@ -1028,7 +1106,7 @@ class EphemerisModel:
         return [np.broadcast_to(np.asarray(x, float), shape).reshape(-1) for x in (c, r)]
 
     def project(self, lon_deg, lat_deg, h_m, *, tol_px: float = 1e-8, max_iter: int = 20,
-                guess=None, full_output: bool = False):
+                guess=None, full_output: bool = False, engine: str = "compiled"):
         """Ground to image.
 
         Solves F(col, row) = 0 (module docstring) for the line and the sample
@@ -1056,6 +1134,11 @@ class EphemerisModel:
         full_output : bool
             If True return an `EphemerisProjection` (per-point status mask)
             instead of raising for failed points.
+        engine : {"compiled", "numpy"}
+            "compiled" (default): the numba kernels of
+            `factors._ephemeris_kernels`, one point at a time in scalar code;
+            "numpy": the vectorised reference `_evaluate`, 5-20x slower per
+            point. They agree to ~1e-10 px.
 
         Returns
         -------
@@ -1073,27 +1156,37 @@ class EphemerisModel:
         _check_solver(tol_px, max_iter)
         shape, (lon, lat, h) = _flat(lon_deg, lat_deg, h_m)
         g = self._ground_from_geodetic(lon, lat, h)
-        col, row, st, its = self._project_ground(g, self._guess_input(guess, shape), tol_px, max_iter)
+        col, row, st, its = self._project_ground(g, self._guess_input(guess, shape), tol_px, max_iter, engine)
         return self._finish(shape, col, row, st, its, full_output, "projected")
 
     def project_ecef(self, p_ecef, *, tol_px: float = 1e-8, max_iter: int = 20, guess=None,
-                     full_output: bool = False):
+                     full_output: bool = False, engine: str = "compiled"):
         """Ground to image for ECEF points ``p_ecef`` (..., 3) metres; otherwise as `project`."""
         _check_solver(tol_px, max_iter)
         shape, g = self._ground_from_ecef(p_ecef)
-        col, row, st, its = self._project_ground(g, self._guess_input(guess, shape), tol_px, max_iter)
+        col, row, st, its = self._project_ground(g, self._guess_input(guess, shape), tol_px, max_iter, engine)
         return self._finish(shape, col, row, st, its, full_output, "projected")
 
-    def _jacobians(self, shape, g, guess, tol_px, max_iter):
-        col, row, st, _ = self._project_ground(g, guess, tol_px, max_iter)
+    def _jacobians(self, shape, g, guess, tol_px, max_iter, engine="compiled"):
+        col, row, st, _ = self._project_ground(g, guess, tol_px, max_iter, engine)
         if not np.all(st == 0):
             self._finish(shape, col, row, st, np.zeros_like(st), False, "projected")
+        if engine == "compiled":
+            from . import _ephemeris_kernels as _k
+
+            P = col.size
+            J_G = np.empty((P, 2, 3))
+            J_th = np.empty((P, 2, N_CORRECTIONS))
+            if P:
+                _k.jacobian_kernel(col, row, self._ground_args(g), *self._kernel_model, J_G, J_th)
+            return col, row, J_G, J_th
         e = self._evaluate(col, row, g, "all")
         J = np.stack([e.F_col, e.F_row], -1)
         Jinv = np.linalg.inv(J)
         return col, row, -Jinv @ e.F_G, -Jinv @ e.F_th
 
-    def project_jacobians(self, lon_deg, lat_deg, h_m, *, tol_px: float = 1e-8, max_iter: int = 20, guess=None):
+    def project_jacobians(self, lon_deg, lat_deg, h_m, *, tol_px: float = 1e-8, max_iter: int = 20, guess=None,
+                          engine: str = "compiled"):
         """Ground to image with the Jacobians w.r.t. the ground point and the 23 corrections.
 
         Returns
@@ -1114,23 +1207,26 @@ class EphemerisModel:
         Notes
         -----
         Implicit function theorem on F(col, row; G, theta) = 0 (module
-        docstring), every partial analytic.
+        docstring), every partial analytic. ``engine`` as `project`.
         """
         _check_solver(tol_px, max_iter)
         shape, (lon, lat, h) = _flat(lon_deg, lat_deg, h_m)
         g = self._ground_from_geodetic(lon, lat, h)
-        col, row, J_G, J_th = self._jacobians(shape, g, self._guess_input(guess, shape), tol_px, max_iter)
+        col, row, J_G, J_th = self._jacobians(shape, g, self._guess_input(guess, shape), tol_px, max_iter,
+                                              _engine(engine))
         dG = np.stack(
             [g.east * (g.n_h * g.cos_lat * _DEG)[:, None], g.north * (g.m_h * _DEG)[:, None], g.up], -1
         )  # (P, 3, 3) d p_ecef / d (lon_deg, lat_deg, h_m)
         return (col.reshape(shape), row.reshape(shape), (J_G @ dG).reshape(shape + (2, 3)),
                 J_th.reshape(shape + (2, N_CORRECTIONS)))
 
-    def project_ecef_jacobians(self, p_ecef, *, tol_px: float = 1e-8, max_iter: int = 20, guess=None):
+    def project_ecef_jacobians(self, p_ecef, *, tol_px: float = 1e-8, max_iter: int = 20, guess=None,
+                               engine: str = "compiled"):
         """As `project_jacobians` for ECEF points; ``jac_ground`` is d(col, row)/d p_ecef, pixels per metre."""
         _check_solver(tol_px, max_iter)
         shape, g = self._ground_from_ecef(p_ecef)
-        col, row, J_G, J_th = self._jacobians(shape, g, self._guess_input(guess, shape), tol_px, max_iter)
+        col, row, J_G, J_th = self._jacobians(shape, g, self._guess_input(guess, shape), tol_px, max_iter,
+                                              _engine(engine))
         return (col.reshape(shape), row.reshape(shape), J_G.reshape(shape + (2, 3)),
                 J_th.reshape(shape + (2, N_CORRECTIONS)))
 

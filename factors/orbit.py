@@ -126,7 +126,6 @@ import numpy as np
 from .geodesy import WGS84_A_M, WGS84_B_M, ecef2geodetic, enu_rotation, geodetic2ecef, metres_per_degree
 from .pushbroom import PushbroomError
 from .line_time import solve_line_time
-from .rotations import opk_matrix_derivatives
 
 __all__ = [
     "WGS84_GM_M3_S2",
@@ -213,19 +212,54 @@ class OrbitProjection:
 def _rot1(a):
     """R1(a) and dR1/da, shapes a.shape + (3, 3)."""
     a = np.asarray(a, float)
-    c, s, z, o = np.cos(a), np.sin(a), np.zeros_like(a), np.ones_like(a)
-    R = np.stack([np.stack([o, z, z], -1), np.stack([z, c, s], -1), np.stack([z, -s, c], -1)], -2)
-    dR = np.stack([np.stack([z, z, z], -1), np.stack([z, -s, c], -1), np.stack([z, -c, -s], -1)], -2)
+    c, s = np.cos(a), np.sin(a)
+    R = np.zeros(a.shape + (3, 3))
+    dR = np.zeros(a.shape + (3, 3))
+    R[..., 0, 0] = 1.0
+    R[..., 1, 1] = c
+    R[..., 1, 2] = s
+    R[..., 2, 1] = -s
+    R[..., 2, 2] = c
+    dR[..., 1, 1] = -s
+    dR[..., 1, 2] = c
+    dR[..., 2, 1] = -c
+    dR[..., 2, 2] = -s
     return R, dR
 
 
 def _rot3(a):
     """R3(a) and dR3/da, shapes a.shape + (3, 3)."""
     a = np.asarray(a, float)
-    c, s, z, o = np.cos(a), np.sin(a), np.zeros_like(a), np.ones_like(a)
-    R = np.stack([np.stack([c, s, z], -1), np.stack([-s, c, z], -1), np.stack([z, z, o], -1)], -2)
-    dR = np.stack([np.stack([-s, c, z], -1), np.stack([-c, -s, z], -1), np.stack([z, z, z], -1)], -2)
+    c, s = np.cos(a), np.sin(a)
+    R = np.zeros(a.shape + (3, 3))
+    dR = np.zeros(a.shape + (3, 3))
+    R[..., 0, 0] = c
+    R[..., 0, 1] = s
+    R[..., 1, 0] = -s
+    R[..., 1, 1] = c
+    R[..., 2, 2] = 1.0
+    dR[..., 0, 0] = -s
+    dR[..., 0, 1] = c
+    dR[..., 1, 0] = -c
+    dR[..., 1, 1] = -s
     return R, dR
+
+
+def _opk_derivatives(o, p, k):
+    """`factors.rotations.opk_matrix_derivatives` for (N,) angles, the same products in the same order,
+    with the matrices filled in place (numpy's stacking of 36 small arrays cost more than the products)."""
+    co, so, cp, sp, ck, sk = np.cos(o), np.sin(o), np.cos(p), np.sin(p), np.cos(k), np.sin(k)
+    n = o.shape
+    Mo, Mp, Mk, dMo, dMp, dMk = (np.zeros(n + (3, 3)) for _ in range(6))
+    Mo[..., 0, 0] = 1.0
+    Mo[..., 1, 1], Mo[..., 1, 2], Mo[..., 2, 1], Mo[..., 2, 2] = co, so, -so, co
+    Mp[..., 0, 0], Mp[..., 0, 2], Mp[..., 1, 1], Mp[..., 2, 0], Mp[..., 2, 2] = cp, -sp, 1.0, sp, cp
+    Mk[..., 0, 0], Mk[..., 0, 1], Mk[..., 1, 0], Mk[..., 1, 1], Mk[..., 2, 2] = ck, sk, -sk, ck, 1.0
+    dMo[..., 1, 1], dMo[..., 1, 2], dMo[..., 2, 1], dMo[..., 2, 2] = -so, co, -co, -so
+    dMp[..., 0, 0], dMp[..., 0, 2], dMp[..., 2, 0], dMp[..., 2, 2] = -sp, -cp, cp, -sp
+    dMk[..., 0, 0], dMk[..., 0, 1], dMk[..., 1, 0], dMk[..., 1, 1] = -sk, ck, -ck, -sk
+    KP = Mk @ Mp
+    return KP @ Mo, KP @ dMo, Mk @ dMp @ Mo, dMk @ Mp @ Mo
 
 
 def _mv(A, v):
@@ -542,7 +576,7 @@ class OrbitalPushbroom:
         q[:, 2] += r
         q_dot = Bd @ pos_c.T
         q_dot[:, 2] += n * dr_dM
-        Ma, dMr, dMp, dMy = opk_matrix_derivatives(att[:, 0], att[:, 1], att[:, 2])
+        Ma, dMr, dMp, dMy = _opk_derivatives(att[:, 0], att[:, 1], att[:, 2])
         V = _rot1(psi)[0]
         A = V @ Ma
         A_dot = V @ (dMr * att_d[:, 0, None, None] + dMp * att_d[:, 1, None, None] + dMy * att_d[:, 2, None, None])

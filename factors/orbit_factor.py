@@ -30,8 +30,33 @@ Factors
 re-exported here.
 
 `resect_orbit` adjusts one image's parameters to control points, with priors,
-rank reporting and `gtsam.Marginals` covariances. (It is an estimation
-problem and would sit naturally in `estimation`; it lives here for now.)
+rank reporting and covariances. (It is an estimation problem and would sit
+naturally in `estimation`; it lives here for now.) Two paths give one answer
+(DESIGN.md, "One answer from two paths"):
+
+``path="batch"`` (default)
+    every evaluation one batched projection of all points with their
+    Jacobians (`factors.sensors.OrbitSensor.project_jacobians`); control
+    points with covariances (``points_cov_m2``) are variables eliminated
+    per point (3 x 3 blocks, the Schur complement onto the k parameters), so
+    the solve costs N small inversions and one k x k Cholesky; the iteration
+    is `factors.ephemeris_factor.gauss_newton_arrays` (the rules of
+    `estimation.solvers.gauss_newton`, but steps too small for the error test
+    to judge are taken without it) and the covariance the inverse reduced
+    normal matrix.
+``path="graph"``
+    the GTSAM graph: one `orbit_control_factor` for fixed points, or one
+    `orbit_factor` (CustomFactor) and one ``PriorFactorPoint3`` per point
+    with covariances, `estimation.solvers.gauss_newton` and
+    ``gtsam.Marginals``. Measured: 219 s for 200 points with covariances
+    (GTSAM copies the Values into every callback), against a fraction of a
+    second in batch. The tests check that both agree (1e-6 relative).
+
+The projections round at ~1e-10 px, and near the optimum that hides a
+step's decrease from the error test: the graph path stops wherever the
+halvings fail, on some scenes 1e-6-2e-6 posterior sigmas short of the
+Gauss-Newton fixed point, which the batch path reaches (see
+`factors.ephemeris_factor.gauss_newton_arrays`).
 """
 
 from __future__ import annotations
@@ -56,6 +81,7 @@ __all__ = [
     "orbit_control_factor",
     "orbit_prior_factor",
     "OrbitResectionResult",
+    "RESECTION_PATHS",
     "resect_orbit",
 ]
 
@@ -283,6 +309,9 @@ class OrbitResectionResult:
 
 SENSOR_KEY = gtsam.symbol("o", 0)
 
+RESECTION_PATHS: tuple[str, ...] = ("batch", "graph")
+"""The implementations of `resect_orbit` (module docstring)."""
+
 
 def _information(graph, values, keys, n):
     """Information of the first n tangent dims (the variables ``keys``): the Schur complement of the rest."""
@@ -311,6 +340,7 @@ def resect_orbit(
     scales=None,
     rank_rel_tol: float = 1e-4,
     max_iter: int = 50,
+    path: str = "batch",
     **project_options,
 ) -> OrbitResectionResult:
     """Adjust an orbital pushbroom's parameters to ground control points.
@@ -347,6 +377,10 @@ def resect_orbit(
         estimated, only guessed from the noise.
     max_iter : int
         Gauss-Newton iteration cap (`estimation.solvers.gauss_newton`).
+    path : {"batch", "graph"}
+        "batch" (default): batched projections and a per-point Schur
+        elimination; "graph": GTSAM CustomFactors and Marginals (module
+        docstring). The same answer to ~1e-9 relative.
     **project_options
         Passed to `OrbitalPushbroom.project_ecef` (e.g. ``margin_rows``).
 
@@ -364,9 +398,6 @@ def resect_orbit(
     ValueError
         For bad input.
     """
-    from estimation.degeneracy import RankDeficiencyError, undetermined_directions
-    from estimation.solvers import gauss_newton
-
     P = np.asarray(points_enu_m, float)
     if P.ndim != 2 or P.shape[1] != 3:
         raise ValueError(f"`points_enu_m` must have shape (N, 3), got {P.shape}")
@@ -375,9 +406,52 @@ def resect_orbit(
     sig = np.broadcast_to(np.asarray(sigma_px, float), (N,))
     if not np.all(np.isfinite(sig) & (sig > 0)):
         raise ValueError("`sigma_px` must be positive and finite")
+    if path not in RESECTION_PATHS:
+        raise ValueError(f"`path` must be one of {RESECTION_PATHS}, got {path!r}")
     idx = free_indices(free)
     names = tuple(ORBIT_PARAMS[i] for i in idx)
     sc = _scales(scales, idx)
+    C = None if points_cov_m2 is None else np.broadcast_to(np.asarray(points_cov_m2, float), (N, 3, 3))
+    run = _resect_graph if path == "graph" else _resect_batch
+    z, cov_z, Pe, resid, err, its, conv = run(model0, frame, P, meas, sig, idx, names, sc, prior_sigmas, C, scales,
+                                              rank_rel_tol, max_iter, project_options)
+    k = idx.size
+    model = corrected_model(model0, z, names, scales)
+    dof = 2 * N if prior_sigmas is not None else 2 * N - k
+    vf = 2.0 * err / dof if dof > 0 else float("nan")
+    D = np.diag(sc)
+    return OrbitResectionResult(model, names, sc * z, D @ cov_z @ D, z, cov_z, Pe, resid, float(vf), its, conv)
+
+
+def _rank_error(A, names, rank_rel_tol):
+    from estimation.degeneracy import RankDeficiencyError, undetermined_directions
+
+    dirs = undetermined_directions(A, names, rel_tol=rank_rel_tol)  # Jacobi-scaled
+    if dirs:
+        raise RankDeficiencyError(
+            "the control does not determine the orbital parameters: (nearly) undetermined combination(s) "
+            + "; ".join(f"[{d.description}] (relative eigenvalue {d.relative:.1e})" for d in dirs)
+            + " (Jacobi-scaled: each parameter in units of its own information). Add priors (prior_sigmas) or "
+            "free fewer parameters.",
+            dirs,
+        )
+
+
+def _indeterminate(A, names, who):
+    from estimation.degeneracy import RankDeficiencyError, undetermined_directions
+
+    d = undetermined_directions(A, names, rel_tol=1.0)[0]
+    return RankDeficiencyError(
+        f"{who} found the system indeterminate; the weakest combination is [{d.description}] "
+        f"(relative eigenvalue {d.relative:.1e}). Add priors (prior_sigmas) or free fewer parameters.", [d])
+
+
+def _resect_graph(model0, frame, P, meas, sig, idx, names, sc, prior_sigmas, C, scales, rank_rel_tol, max_iter,
+                  project_options):
+    """The GTSAM path: returns (z, cov_z, points, residuals, error, iterations, converged)."""
+    from estimation.solvers import gauss_newton
+
+    N = P.shape[0]
     k = idx.size
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
@@ -385,11 +459,10 @@ def resect_orbit(
     if prior_sigmas is not None:
         graph.add(orbit_prior_factor(SENSOR_KEY, names, prior_sigmas, scales))
     point_keys = []
-    if points_cov_m2 is None:
+    if C is None:
         graph.add(orbit_control_factor(model0, frame, SENSOR_KEY, P, meas, sig, free=names, scales=scales,
                                        **project_options))
     else:
-        C = np.broadcast_to(np.asarray(points_cov_m2, float), (N, 3, 3))
         for i in range(N):
             pk = gtsam.symbol("g", i)
             point_keys.append(pk)
@@ -397,40 +470,167 @@ def resect_orbit(
             graph.add(gtsam.PriorFactorPoint3(pk, P[i], noise_model(C[i], 3, f"points_cov_m2[{i}]")))
             graph.add(orbit_factor(model0, frame, SENSOR_KEY, meas[i], float(sig[i]), point_key=pk, free=names,
                                    scales=scales, **project_options))
-
-    def check_rank(vals):
-        A = _information(graph, vals, [SENSOR_KEY], k)
-        dirs = undetermined_directions(A, names, rel_tol=rank_rel_tol)  # Jacobi-scaled
-        if dirs:
-            raise RankDeficiencyError(
-                "the control does not determine the orbital parameters: (nearly) undetermined combination(s) "
-                + "; ".join(f"[{d.description}] (relative eigenvalue {d.relative:.1e})" for d in dirs)
-                + " (Jacobi-scaled: each parameter in units of its own information). Add priors (prior_sigmas) or "
-                "free fewer parameters.",
-                dirs,
-            )
-
     if prior_sigmas is None:
-        check_rank(values)
+        _rank_error(_information(graph, values, [SENSOR_KEY], k), names, rank_rel_tol)
     try:
         res = gauss_newton(graph, values, max_iter=max_iter, raise_on_failure=False)
         est = res.values
         keys = gtsam.KeyVector([SENSOR_KEY])
         cov_z = gtsam.Marginals(graph, est).jointMarginalCovariance(keys).fullMatrix()
     except RuntimeError as exc:  # GTSAM's IndeterminantLinearSystemException
-        A = _information(graph, values, [SENSOR_KEY], k)
-        d = undetermined_directions(A, names, rel_tol=1.0)[0]
-        raise RankDeficiencyError(
-            f"GTSAM found the system indeterminate; the weakest combination is [{d.description}] "
-            f"(relative eigenvalue {d.relative:.1e}). Add priors (prior_sigmas) or free fewer parameters.", [d]
-        ) from exc
+        raise _indeterminate(_information(graph, values, [SENSOR_KEY], k), names, "GTSAM") from exc
     z = np.asarray(est.atVector(SENSOR_KEY), float)
     model = corrected_model(model0, z, names, scales)
     Pe = np.array([est.atPoint3(pk) for pk in point_keys]) if point_keys else P.copy()
     c, r = model.project_ecef(frame.enu2ecef(Pe), **project_options)
     resid = np.column_stack([c, r]) - meas
-    dof = 2 * N if prior_sigmas is not None else 2 * N - k
-    vf = 2.0 * graph.error(est) / dof if dof > 0 else float("nan")
-    D = np.diag(sc)
-    return OrbitResectionResult(model, names, sc * z, D @ cov_z @ D, z, cov_z, Pe, resid, float(vf),
-                                res.iterations, res.converged)
+    return z, np.asarray(cov_z, float), Pe, resid, float(graph.error(est)), res.iterations, res.converged
+
+
+def _spd_solve(S, g=None, *, inverse=False):
+    """Jacobi-scaled Cholesky solve of S x = g and/or S^-1 (LinAlgError if S is not positive definite)."""
+    from scipy.linalg import cho_factor, cho_solve
+
+    d = np.sqrt(np.diag(S))
+    if not np.all(np.isfinite(d) & (d > 0)):
+        raise np.linalg.LinAlgError("the reduced normal matrix has a zero or non-finite diagonal")
+    c = cho_factor(S / np.outer(d, d), lower=False, check_finite=False)
+    diag = np.abs(np.diag(c[0]))
+    if diag.min() <= 1e-7 * diag.max():  # scaled condition number above 1e14
+        raise np.linalg.LinAlgError("the reduced normal matrix is (numerically) singular")
+    out = []
+    if g is not None:
+        out.append(cho_solve(c, g / d, check_finite=False) / d)
+    if inverse:
+        Si = cho_solve(c, np.eye(d.size), check_finite=False) / np.outer(d, d)
+        out.append(0.5 * (Si + Si.T))
+    return out[0] if len(out) == 1 else tuple(out)
+
+
+def _point_information(C):
+    """(N, 3, 3) inverses of the control-point covariances, checked as `noise_model` checks one."""
+    if not np.all(np.isfinite(C)):
+        i = int(np.flatnonzero(~np.all(np.isfinite(C.reshape(-1, 9)), axis=1))[0])
+        raise ValueError(f"`points_cov_m2[{i}]` must be finite, got {C[i]!r}")
+    asym = ~np.all(np.isclose(C, np.swapaxes(C, -1, -2), rtol=1e-12, atol=0).reshape(-1, 9), axis=1)
+    if asym.any():
+        raise ValueError(f"`points_cov_m2[{int(np.flatnonzero(asym)[0])}]` covariance must be symmetric")
+    ev = np.linalg.eigvalsh(C)
+    bad = ~np.all(ev > 0, axis=1)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"`points_cov_m2[{i}]` covariance must be positive definite, eigenvalues {ev[i]}")
+    Ci = np.linalg.inv(C)
+    return 0.5 * (Ci + np.swapaxes(Ci, -1, -2))
+
+
+def _resect_batch(model0, frame, P, meas, sig, idx, names, sc, prior_sigmas, C, scales, rank_rel_tol, max_iter,
+                  project_options):
+    """The batch path (module docstring): returns as `_resect_graph`."""
+    from .ephemeris_factor import RESIDUAL_FLOOR_PX, gauss_newton_arrays, whitened_solve
+    from .orbit import OrbitError
+    from .sensors.orbit_sensor import OrbitSensor
+
+    N = P.shape[0]
+    k = idx.size
+    opts = dict(project_options)
+    opts.pop("full_output", None)
+    margin = opts.pop("margin_rows", 0.0)
+    theta0 = model0.params[idx]
+    sensor = OrbitSensor(model0, frame, names, margin_rows=margin, solver_options=opts)
+    wz = None
+    if prior_sigmas is not None:
+        s = np.asarray(prior_sigmas, float)
+        if s.shape != (len(ORBIT_PARAMS),) or not np.all(np.isfinite(s) & (s > 0)):
+            raise ValueError(f"`sigmas` must be {len(ORBIT_PARAMS)} positive finite numbers, got shape {s.shape}")
+        wz = sc / s[idx]  # 1 / sigma_z, as orbit_prior_factor
+    w = 1.0 / sig
+    Ci = None if C is None else _point_information(C)
+
+    def split(x):
+        return x[:k], (P if Ci is None else x[k:].reshape(N, 3))
+
+    def project(x, jac):
+        z, Pe = split(x)
+        sn = sensor.with_params(theta0 + sc * z)
+        pr = sn.project_jacobians(Pe) if jac else sn.project(Pe)
+        if not pr.ok.all():
+            bad = np.flatnonzero(~pr.ok)
+            raise OrbitError(f"{bad.size} of {N} point(s) not imaged at the current parameters; first indices "
+                             f"{bad[:10].tolist()}", bad, pr.status[bad])
+        return pr, z, Pe
+
+    def error(x):
+        pr, z, Pe = project(x, False)
+        r = (pr.pixels - meas) * w[:, None]
+        e = 0.5 * float(np.sum(r * r))
+        if wz is not None:
+            e += 0.5 * float(np.sum((z * wz) ** 2))
+        if Ci is not None:
+            d = Pe - P
+            e += 0.5 * float(np.einsum("ni,nij,nj->", d, Ci, d))
+        return e
+
+    def system(x):
+        """The linearised system at x: the whitened rows (fixed points) or the reduced normal equations."""
+        pr, z, Pe = project(x, True)
+        r = (pr.pixels - meas) * w[:, None]  # (N, 2) whitened residuals
+        Jz = pr.J_params * (sc * w[:, None, None])  # (N, 2, k) per unit of z
+        if Ci is None:
+            A = Jz.reshape(2 * N, k)
+            b = -r.reshape(-1)
+            if wz is not None:
+                A = np.vstack([A, np.diag(wz)])
+                b = np.concatenate([b, -z * wz])
+            return pr, A, b
+        Jp = pr.J_point * w[:, None, None]  # (N, 2, 3) per metre
+        Jz2 = Jz.reshape(2 * N, k)
+        Hzz = Jz2.T @ Jz2
+        gz = -Jz2.T @ r.reshape(-1)
+        if wz is not None:
+            Hzz = Hzz + np.diag(wz * wz)
+            gz = gz - z * wz * wz
+        JzT = np.swapaxes(Jz, 1, 2)
+        Hzp = JzT @ Jp  # (N, k, 3)
+        Hpp = np.swapaxes(Jp, 1, 2) @ Jp + Ci  # (N, 3, 3)
+        gp = -np.einsum("nri,nr->ni", Jp, r) - np.einsum("nij,nj->ni", Ci, Pe - P)
+        Hinv = np.linalg.inv(Hpp)
+        T = Hzp @ Hinv  # (N, k, 3)
+        S = Hzz - np.einsum("nka,nla->kl", T, Hzp)
+        g = gz - np.einsum("nka,na->k", T, gp)
+        return pr, 0.5 * (S + S.T), g, Hzp, Hinv, gp, gz
+
+    def information(x):  # of the parameters, the points eliminated (as `_information` of the graph)
+        out = system(x)
+        return out[1].T @ out[1] if Ci is None else out[1]
+
+    x0 = np.zeros(k) if Ci is None else np.concatenate([np.zeros(k), P.reshape(-1)])
+    if prior_sigmas is None:
+        _rank_error(information(x0), names, rank_rel_tol)
+
+    def step(x):
+        """The Gauss-Newton step, its predicted decrease 0.5 delta' g (g = A' b of the whole system) and the
+        rounding bound of `gauss_newton_arrays`."""
+        out = system(x)
+        noise = RESIDUAL_FLOOR_PX * float(np.sum(np.abs(out[0].pixels - meas) * (w * w)[:, None]))
+        if Ci is None:
+            A, b = out[1], out[2]
+            dz = whitened_solve(A, b)
+            return dz, 0.5 * float(dz @ (A.T @ b)), noise
+        _, S, g, Hzp, Hinv, gp, gz = out
+        dz = _spd_solve(S, g)
+        dp = np.einsum("nij,nj->ni", Hinv, gp - np.einsum("nka,k->na", Hzp, dz))
+        return np.concatenate([dz, dp.reshape(-1)]), 0.5 * float(dz @ gz + np.sum(dp * gp)), noise
+
+    try:
+        res = gauss_newton_arrays(error, step, x0, max_iter=max_iter, raise_on_failure=False)
+        out = system(res.x)
+        if Ci is None:
+            _, cov_z = whitened_solve(out[1], out[2], covariance=True)
+        else:
+            cov_z = _spd_solve(out[1], inverse=True)
+    except np.linalg.LinAlgError as exc:
+        raise _indeterminate(information(x0), names, "the Cholesky factorisation") from exc
+    z, Pe = split(res.x)
+    pr = out[0]
+    return z.copy(), cov_z, np.array(Pe, float), pr.pixels - meas, res.error, res.iterations, res.converged

@@ -580,3 +580,217 @@ def test_without_prior_the_rank_deficiency_is_named(models):
     # the principal distance and the across-track scale y1 are the same image scale
     assert any("f_mm" in d and "y1_mm" in d for d in desc), desc
     assert "DEFAULT_SIGMAS" in str(info.value)
+
+
+# --- the compiled engine against the numpy reference (issue 15) ----------------------------------
+# The kernels of `factors._ephemeris_kernels` re-implement `EphemerisModel._evaluate` point by point;
+# the numpy code stays the definition. Both stop Newton at 1e-8 px from the same start, so the pixels
+# differ by the float64 floor of one evaluation (~2e-9 px on a 35,000-pixel image, 1e-13 relative).
+ENGINE_RTOL = 1e-9  # the brief's bound for projections, relative
+ENGINE_ATOL_PX = 1e-8  # and absolute near col = 0 (the solver's tolerance)
+ENGINE_JAC_RTOL = 1e-9  # Jacobians: relative to the largest entry of their column
+
+EFFECT_SETS = [{}, {"aberration": False, "light_time": False, "refraction": False}, {"refraction": False},
+               {"aberration": False}, {"light_time": False}]
+
+
+def _engine_points(model, n=7, heights=(-400.0, 0.0, 2500.0)):
+    sd = model.support
+    u = np.linspace(0.0, 1.0, n)
+    c, r, h = (a.ravel() for a in np.meshgrid(u * (sd.n_cols - 1), u * (sd.n_rows - 1), heights))
+    lon, lat = model.localize(c, r, h)
+    return lon, lat, h
+
+
+def _column_close(a, b, rtol, name):
+    scale = np.abs(b).max(axis=tuple(range(b.ndim - 1)), keepdims=True)
+    err = np.abs(a - b) / np.where(scale > 0, scale, 1.0)
+    assert err.max() <= rtol, f"{name}: max |a - b| / column scale = {err.max():.3g}"
+
+
+@pytest.mark.parametrize("effects", EFFECT_SETS)
+def test_compiled_projection_equals_numpy_reference(models, effects):
+    model = _perturbed(models["rpcm_wv01_2017.xml"], 11).with_effects(**effects)
+    lon, lat, h = _engine_points(model)
+    # add points that fail: 550 km along track (outside the samples) and the antipode (below the horizon)
+    lon = np.concatenate([lon, [lon[0], lon[0] - 180.0]])
+    lat = np.concatenate([lat, [lat[0] + 5.0, -lat[0]]])
+    h = np.concatenate([h, [0.0, 0.0]])
+    a = model.project(lon, lat, h, full_output=True)
+    b = model.project(lon, lat, h, full_output=True, engine="numpy")
+    np.testing.assert_array_equal(a.status, b.status)
+    assert np.all(a.status[-2:] != 0) and np.all(a.status[:-2] == 0)
+    if model.refraction:  # the horizon test is the refraction's cos z > 0
+        assert a.status[-2] == 1 and a.status[-1] == 2
+    ok = a.status == 0
+    np.testing.assert_allclose(a.col[ok], b.col[ok], rtol=ENGINE_RTOL, atol=ENGINE_ATOL_PX)
+    np.testing.assert_allclose(a.row[ok], b.row[ok], rtol=ENGINE_RTOL, atol=ENGINE_ATOL_PX)
+    assert np.abs(a.iterations - b.iterations).max() <= 1  # the same Newton, up to the last rounding
+    # the ECEF entry and a starting guess: the same
+    p = geodetic2ecef(lon[ok], lat[ok], h[ok])
+    guess = (a.col[ok] + 0.3, a.row[ok] - 0.2)
+    c1, r1 = model.project_ecef(p, guess=guess)
+    c2, r2 = model.project_ecef(p, guess=guess, engine="numpy")
+    np.testing.assert_allclose(c1, c2, rtol=ENGINE_RTOL, atol=ENGINE_ATOL_PX)
+    np.testing.assert_allclose(r1, r2, rtol=ENGINE_RTOL, atol=ENGINE_ATOL_PX)
+
+
+@pytest.mark.parametrize("effects", EFFECT_SETS[:3])
+def test_compiled_jacobians_equal_numpy_reference(models, effects):
+    model = _perturbed(models["rpcm_wv01_2012_fullisd.xml"], 12).with_effects(**effects)
+    lon, lat, h = _engine_points(model, 5)
+    a = model.project_jacobians(lon, lat, h)
+    b = model.project_jacobians(lon, lat, h, engine="numpy")
+    for x, y, name in zip(a, b, ("col", "row", "jac_ground", "jac_corrections")):
+        if x.ndim == 1:
+            np.testing.assert_allclose(x, y, rtol=ENGINE_RTOL, atol=ENGINE_ATOL_PX)
+        else:
+            _column_close(x, y, ENGINE_JAC_RTOL, name)
+    p = geodetic2ecef(lon, lat, h)
+    a = model.project_ecef_jacobians(p)
+    b = model.project_ecef_jacobians(p, engine="numpy")
+    _column_close(a[2], b[2], ENGINE_JAC_RTOL, "jac_ecef")
+    _column_close(a[3], b[3], ENGINE_JAC_RTOL, "jac_corrections (ecef)")
+
+
+@pytest.mark.parametrize("effects", EFFECT_SETS)
+def test_compiled_partials_equal_numpy_reference_away_from_the_root(models, effects):
+    """Every output of the kernel's `_evaluate` (F, F_col, F_row, F_G, F_th) at pixels that do not solve
+    F = 0, against `EphemerisModel._evaluate` (the definition); eph_nodes 6, att_nodes 3 too."""
+    from factors import _ephemeris_kernels as K
+    from factors.ephemeris import _DEG, _ground
+
+    base = _perturbed(models["rpcm_wv01_2017.xml"], 13).with_effects(**effects)
+    for model in (base, dataclasses.replace(base, eph_nodes=6, att_nodes=3)):
+        lon, lat, h = _engine_points(model, 4)
+        rng = np.random.default_rng(3)
+        c, r = model.project(lon, lat, h)
+        c = c + rng.uniform(-40.0, 40.0, c.size)
+        r = r + rng.uniform(-40.0, 40.0, r.size)
+        g = _ground(lon * _DEG, lat * _DEG, h)
+        ref = model._evaluate(c, r, g, "all")
+        out = np.empty((c.size, 2, K.N_OUT))
+        ok = np.empty(c.size, np.bool_)
+        K.evaluate_kernel(c, r, model._ground_args(g), *model._kernel_model, 2, out, ok)
+        np.testing.assert_array_equal(ok, ref.ok)
+        _column_close(out[:, :, 0], ref.F, 1e-9, "F")
+        _column_close(out[:, :, 1], ref.F_col, 1e-12, "F_col")
+        _column_close(out[:, :, 2], ref.F_row, 1e-9, "F_row")
+        _column_close(out[:, :, 3:6], ref.F_G, 1e-9, "F_G")
+        _column_close(out[:, :, 6:], ref.F_th, 1e-9, "F_th")
+
+
+def test_engine_is_validated(models):
+    model = models["rpcm_wv01_2017.xml"]
+    with pytest.raises(ValueError, match="engine"):
+        model.project(0.0, 0.0, 0.0, engine="fortran")
+    with pytest.raises(ValueError, match="engine"):
+        model.project_ecef_jacobians([[6.4e6, 0.0, 0.0]], engine="gpu")
+    # empty batches pass through
+    c, r = model.project(np.zeros(0), np.zeros(0), np.zeros(0))
+    assert c.shape == (0,) and r.shape == (0,)
+
+
+def test_sensor_guess_gives_the_same_pixels(models):
+    from factors.sensors import EphemerisSensor
+
+    model = _perturbed(models["rpcm_wv01_2017.xml"], 14)
+    frame = _frame(model)
+    lon, lat, h = _engine_points(model, 3, (100.0,))
+    p = frame.geodetic2enu(lon, lat, h)
+    sn = EphemerisSensor(model, frame)
+    a = sn.project_jacobians(p)
+    b = sn.project_jacobians(p, guess=a.pixels + 0.4)
+    np.testing.assert_allclose(b.pixels, a.pixels, rtol=0, atol=ATOL_PX)
+    _column_close(b.J_params, a.J_params, 1e-9, "J_params")
+    np.testing.assert_allclose(sn.project(p, guess=a.pixels).pixels, a.pixels, rtol=0, atol=ATOL_PX)
+    with pytest.raises(ValueError, match="guess"):
+        sn.project(p, guess=a.pixels[:2])
+
+
+# --- the batch adjustment against the GTSAM graph (issue 15) -------------------------------------
+# Both run the same Gauss-Newton (estimation.solvers.gauss_newton's rules) on the same residuals; the
+# graph path eliminates one CustomFactor per control point in GTSAM, the batch path solves the stacked
+# system in numpy. Agreement is limited by the float64 floor of the projections (~1e-9 px per residual),
+# which decides the last accepted step: here ~1e-9 of the posterior sigmas.
+PATH_RTOL = 1e-6  # the brief's bound for adjusted corrections and covariances, relative
+
+
+def _assert_same_adjustment(a, b):
+    sd = np.sqrt(np.diag(b.covariance))
+    assert a.names == b.names
+    assert np.abs(a.corrections - b.corrections).max() <= PATH_RTOL * np.abs(b.corrections).max()
+    assert np.all(np.abs(a.corrections - b.corrections) <= PATH_RTOL * sd)
+    np.testing.assert_allclose(a.covariance, b.covariance, rtol=PATH_RTOL,
+                               atol=PATH_RTOL * np.abs(b.covariance).max())
+    corr = np.abs(a.covariance - b.covariance) / np.outer(sd, sd)
+    assert corr.max() <= PATH_RTOL
+    np.testing.assert_allclose(a.residuals_px, b.residuals_px, rtol=0, atol=1e-6)
+    assert a.error == pytest.approx(b.error, rel=PATH_RTOL)
+    assert a.converged and b.converged
+    np.testing.assert_allclose(a.model.corrections, b.model.corrections, rtol=PATH_RTOL,
+                               atol=PATH_RTOL * np.abs(b.model.corrections).max())
+
+
+@pytest.mark.parametrize("case", ["prior", "no_prior_subset", "prior_subset"])
+def test_batch_adjustment_equals_the_graph_path(models, case):
+    model = models["rpcm_wv01_2017.xml"]
+    frame = _frame(model)
+    rng = np.random.default_rng({"prior": 31, "no_prior_subset": 32, "prior_subset": 33}[case])
+    truth = rng.normal(0.0, SIGMAS)
+    pts, z = _gcps(model.with_corrections(truth), frame, rng, 4, 0.5)
+    kw = {}
+    if case == "no_prior_subset":
+        kw = dict(free=["omega_rad", "phi_rad", "kappa_rad", "omega_rate_rad_s", "phi_rate_rad_s", "f_mm"],
+                  prior_sigmas=None)
+    elif case == "prior_subset":
+        kw = dict(free=["X_m", "phi_rad", "y1_mm", "f_mm", "kappa_acc_rad_s2"],
+                  prior_sigmas=[2.0, 2e-5, 0.01, 0.1, 1e-6])
+    a = adjust_corrections(model, frame, pts, z, 0.5, **kw)
+    b = adjust_corrections(model, frame, pts, z, 0.5, path="graph", **kw)
+    _assert_same_adjustment(a, b)
+    assert "converged" in a.message and a.residuals_px.shape == (16, 2)
+
+
+def test_batch_adjustment_options_and_failures(models):
+    from estimation.solvers import ConvergenceError
+
+    model = models["rpcm_wv01_2017.xml"]
+    frame = _frame(model)
+    rng = np.random.default_rng(34)
+    pts, z = _gcps(_perturbed(model, 8, 1.0), frame, rng, 3, 0.3)
+    with pytest.raises(ValueError, match="path"):
+        adjust_corrections(model, frame, pts, z, path="fast")
+    with pytest.raises(ConvergenceError):
+        adjust_corrections(model, frame, pts, z, 0.3, max_iter=1, rel_tol=0.0)
+    res = adjust_corrections(model, frame, pts, z, 0.3, max_iter=1, rel_tol=0.0, raise_on_failure=False)
+    assert not res.converged and res.iterations == 1
+    with pytest.raises(TypeError):
+        adjust_corrections(model, frame, pts, z, 0.3, tolerance=1.0)
+    # a control point the model cannot see: the batch path names it
+    far = pts.copy()
+    far[2] += [0.0, 600_000.0, 0.0]
+    with pytest.raises(EphemerisError) as info:
+        adjust_corrections(model, frame, far, z, 0.3)
+    assert 2 in info.value.indices.tolist()
+
+
+def test_whitened_solve_against_lstsq():
+    from factors.ephemeris_factor import whitened_solve
+
+    rng = np.random.default_rng(35)
+    A = rng.normal(size=(60, 5)) * np.array([1e-6, 1.0, 1e5, 3.0, 1e-2])  # columns of very different units
+    b = rng.normal(size=60)
+    dx, C = whitened_solve(A, b, covariance=True)
+    np.testing.assert_allclose(dx, np.linalg.lstsq(A, b, rcond=None)[0], rtol=1e-10)
+    np.testing.assert_allclose(C, np.linalg.inv(A.T @ A), rtol=1e-9)
+    # nearly collinear columns (scaled condition number 2e6): the QR fallback, a least-squares solution
+    # (the solution itself is determined only to ~cond x eps relative, so compare the residual norms)
+    B = A.copy()
+    B[:, 4] = B[:, 3] * 1e-2 * (1.0 + 1e-6 * rng.normal(size=60))
+    dx = whitened_solve(B, b)
+    best = np.linalg.norm(B @ np.linalg.lstsq(B, b, rcond=None)[0] - b)
+    assert np.linalg.norm(B @ dx - b) == pytest.approx(best, rel=1e-12)
+    B[:, 4] = B[:, 3]
+    with pytest.raises(np.linalg.LinAlgError):
+        whitened_solve(B, b)

@@ -498,3 +498,95 @@ def test_corrected_model_applies_scaled_corrections(scene):
     m = corrected_model(m0, [2.0, -1.0], ("f_mm", "dz0_m"))
     assert m.named()["f_mm"] == pytest.approx(m0.named()["f_mm"] + 2 * DEFAULT_SIGMAS[7])
     assert m.named()["dz0_m"] == pytest.approx(-20.0)
+
+
+# --------------------------------------------------- batch resection = the GTSAM graph (issue 15)
+# Both paths run estimation.solvers.gauss_newton's iteration on the same residuals; the graph path
+# eliminates CustomFactors in GTSAM (one per point when the points have covariances), the batch path
+# solves the stacked rows (fixed points) or the Schur complement of the 3 x 3 point blocks in numpy.
+# The last accepted step is decided at the float64 floor of the projections (~1e-10 px per residual):
+# on this scene the answers agree to ~1e-10 of the posterior sigmas.
+PATH_RTOL = 1e-6  # the brief's bound for adjusted parameters and covariances, relative
+
+
+def _assert_same_resection(a, b):
+    sd = np.sqrt(np.diag(b.cov_z))
+    assert a.free == b.free
+    assert np.all(np.abs(a.z - b.z) <= PATH_RTOL * sd)
+    assert np.abs(a.correction - b.correction).max() <= PATH_RTOL * np.abs(b.correction).max()
+    np.testing.assert_allclose(a.cov_z, b.cov_z, rtol=PATH_RTOL, atol=PATH_RTOL * np.abs(b.cov_z).max())
+    np.testing.assert_allclose(a.cov, b.cov, rtol=PATH_RTOL, atol=PATH_RTOL * np.abs(b.cov).max())
+    np.testing.assert_allclose(a.points_enu_m, b.points_enu_m, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(a.residuals_px, b.residuals_px, rtol=0, atol=1e-6)
+    assert a.variance_factor == pytest.approx(b.variance_factor, rel=PATH_RTOL)
+    assert np.all(np.abs(a.model.params - b.model.params)[free_indices(a.free)] <= PATH_RTOL * np.sqrt(np.diag(b.cov)))
+    assert a.converged and b.converged
+
+
+@pytest.mark.parametrize("case", ["priors", "priors_points_cov", "no_priors", "no_priors_points_cov",
+                                  "subset_options"])
+def test_batch_resection_equals_the_graph_path(scene, case):
+    rng = np.random.default_rng(20240503)
+    m0 = scene.models[0]
+    n = 10
+    truth = draw_from_prior(m0, DEFAULT_SIGMAS, rng)
+    c, r = truth.project_ecef(scene.points_ecef[:n])
+    meas = np.column_stack([c, r]) + SIGMA_PX * rng.standard_normal((n, 2))
+    P = scene.points_enu_m[:n] + rng.normal(0.0, 1.0, (n, 3)) * ("points_cov" in case)
+    cov = np.diag([1.0, 2.0, 4.0]) if "points_cov" in case else None
+    kw = {"points_cov_m2": cov}
+    if case.startswith("no_priors"):
+        kw.update(prior_sigmas=None, free=DETERMINABLE)
+        truth = m0.with_params(np.where(np.isin(np.arange(26), free_indices(DETERMINABLE)), truth.params,
+                                        m0.params))
+        c, r = truth.project_ecef(scene.points_ecef[:n])
+        meas = np.column_stack([c, r]) + SIGMA_PX * rng.standard_normal((n, 2))
+    if case == "subset_options":
+        kw.update(free=("view_rad", "f_mm", "dy0_m", "pitch1_rad_s", "a_m"), margin_rows=20.0, tol_px=1e-9,
+                  scales=2.0 * DEFAULT_SIGMAS, sigma_px=np.linspace(0.4, 0.8, n))
+    else:
+        kw.update(sigma_px=SIGMA_PX)
+    a = resect_orbit(m0, scene.frame, P, meas, **kw)
+    b = resect_orbit(m0, scene.frame, P, meas, path="graph", **kw)
+    _assert_same_resection(a, b)
+
+
+def test_batch_resection_errors(scene):
+    m0 = scene.models[0]
+    meas = np.column_stack([scene.col[:6, 0], scene.row[:6, 0]])
+    P = scene.points_enu_m[:6]
+    with pytest.raises(ValueError, match="path"):
+        resect_orbit(m0, scene.frame, P, meas, path="fast")
+    bad = np.broadcast_to(np.eye(3), (6, 3, 3)).copy()
+    bad[4, 2, 2] = -1.0
+    with pytest.raises(ValueError, match=r"points_cov_m2\[4\]"):
+        resect_orbit(m0, scene.frame, P, meas, points_cov_m2=bad)
+    bad[4] = [[1.0, 0.5, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+    with pytest.raises(ValueError, match="symmetric"):
+        resect_orbit(m0, scene.frame, P, meas, points_cov_m2=bad)
+    far = P.copy()
+    far[3] += [0.0, 200_000.0, 0.0]  # 200 km north: no line of the image sees it
+    with pytest.raises(OrbitError) as info:
+        resect_orbit(m0, scene.frame, far, meas)
+    assert 3 in info.value.indices.tolist()
+    # the graph path's rank report and the batch path's name the same combination
+    with pytest.raises(RankDeficiencyError) as e1:
+        resect_orbit(m0, scene.frame, P, meas, prior_sigmas=None, free=("view_rad", "dy0_m"))
+    with pytest.raises(RankDeficiencyError) as e2:
+        resect_orbit(m0, scene.frame, P, meas, prior_sigmas=None, free=("view_rad", "dy0_m"), path="graph")
+    assert [d.description for d in e1.value.directions] == [d.description for d in e2.value.directions]
+
+
+def test_orbit_sensor_solver_options(scene):
+    from factors.sensors import OrbitSensor
+
+    m = scene.models[0]
+    s = OrbitSensor(m, scene.frame, solver_options={"tol_px": 1e-10, "n_scan": 8})
+    p = scene.points_enu_m[:5]
+    a = s.project_jacobians(p)
+    c, r = m.project_ecef(scene.points_ecef[:5], margin_rows=50.0, tol_px=1e-10)
+    np.testing.assert_allclose(a.col, c, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(a.row, r, rtol=0, atol=1e-9)
+    assert s.with_params(s.params).solver_options == {"tol_px": 1e-10, "n_scan": 8}
+    with pytest.raises(ValueError, match="solver_options"):
+        OrbitSensor(m, scene.frame, solver_options={"margin_rows": 3.0})

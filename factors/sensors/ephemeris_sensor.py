@@ -67,7 +67,7 @@ from ..ephemeris import (
     write_ephemeris_json,
 )
 from ..geodesy import LocalFrame
-from .base import SensorBase
+from .base import SensorBase, SensorProjection, as_points
 
 __all__ = ["EphemerisSensor", "EPHEMERIS_SIGMA_GROUPS", "ephemeris_correction_indices"]
 
@@ -213,20 +213,43 @@ class EphemerisSensor(SensorBase):
         return np.array([DEFAULT_SIGMAS[n].sigma * ratio[EPHEMERIS_SIGMA_GROUPS[n]] for n in self.free])
 
     # ------------------------------------------------------------ projection
-    def _project(self, p, jacobians):
+    def project(self, p_enu, *, guess=None) -> SensorProjection:
+        """Pixels of local points (N, 3); failures by status, never raised.
+
+        ``guess`` (N, 2), optional: starting pixels of the model's Newton
+        solve (default the image centre, 3-5 iterations); pixels within a
+        fraction of a pixel of the answer (the measurements, or the last
+        solution in an adjustment) need 1-2. The answer is the same to the
+        solver's tolerance (1e-8 px).
+        """
+        return self._project(as_points(p_enu), False, guess)
+
+    def project_jacobians(self, p_enu, *, guess=None) -> SensorProjection:
+        """Pixels and the Jacobians w.r.t. the point, ``params`` and ``io_params``; ``guess`` as `project`."""
+        return self._project(as_points(p_enu), True, guess)
+
+    def _project(self, p, jacobians, guess=None):
         m = self.model
         G = self.frame.enu2ecef(p)
+        g0 = None
+        if guess is not None:
+            g0 = np.asarray(guess, dtype=float)
+            if g0.shape != (p.shape[0], 2) or not np.all(np.isfinite(g0)):
+                raise ValueError(f"`guess` must be finite pixels of shape ({p.shape[0]}, 2), got {g0.shape}")
         solved = {}
 
         def solve():
-            pr = m.project_ecef(G, full_output=True)
+            pr = m.project_ecef(G, full_output=True, guess=None if g0 is None else (g0[:, 0], g0[:, 1]))
             solved["col"] = np.asarray(pr.col, float).reshape(-1)
             solved["row"] = np.asarray(pr.row, float).reshape(-1)
             return solved["col"], solved["row"], np.asarray(pr.status, np.int64).reshape(-1)
 
         def jac(sel):  # after `solve`, from the converged pixels: one Newton step
-            guess = (solved["col"][sel], solved["row"][sel]) if solved else None
-            c, r, Jg, Jt = m.project_ecef_jacobians(G[sel], guess=guess)
+            if solved:
+                start = (solved["col"][sel], solved["row"][sel])
+            else:
+                start = None if g0 is None else (g0[sel, 0], g0[sel, 1])
+            c, r, Jg, Jt = m.project_ecef_jacobians(G[sel], guess=start)
             return (c, r, *self._ecef_chain(Jg, Jt))
 
         return self._project_by_status(p.shape[0], jacobians, solve, jac, EphemerisError)

@@ -63,6 +63,7 @@ ORBIT_PARAM_UNITS: tuple[str, ...] = (
 
 _DEFAULT_KEYWORDS = {k: inspect.signature(default_sigmas).parameters[k].default
                      for k in ("position_m", "angle_rad", "f_mm")}  # 20 m, 5e-5 rad, 0.1 mm
+_SOLVER_OPTIONS = ("tol_px", "max_iter", "n_scan")
 _LOCALIZE_STATUS = {0: 0, 3: 3, 4: 5}  # ORBIT_STATUS 4 (the ray misses the height surface) -> 5
 
 
@@ -82,6 +83,11 @@ class OrbitSensor(SensorBase):
     margin_rows : float
         Lines beyond rows -0.5 and n_rows - 0.5 where points are still
         imaged (the polynomials extrapolated), >= 0.
+    solver_options : mapping, optional
+        ``tol_px``, ``max_iter``, ``n_scan`` of the model's line-time solve
+        (`OrbitalPushbroom.project_ecef`); default the model's defaults. Not
+        a block-file option (not in ``OPTIONS``): the resection
+        (`factors.orbit_factor.resect_orbit`) passes its own.
     """
 
     kind: ClassVar[str] = "orbit"
@@ -96,6 +102,7 @@ class OrbitSensor(SensorBase):
     params: np.ndarray = None
     io_params: np.ndarray = field(default_factory=lambda: np.zeros(0))
     margin_rows: float = 50.0
+    solver_options: dict = None
 
     def __post_init__(self):
         if not isinstance(self.orbit, OrbitalPushbroom):
@@ -115,6 +122,11 @@ class OrbitSensor(SensorBase):
         if not (float(self.margin_rows) >= 0 and np.isfinite(self.margin_rows)):
             raise ValueError(f"`margin_rows` must be a finite number >= 0, got {self.margin_rows!r}")
         object.__setattr__(self, "margin_rows", float(self.margin_rows))
+        opts = dict(self.solver_options or {})
+        bad = sorted(set(opts) - set(_SOLVER_OPTIONS))
+        if bad:
+            raise ValueError(f"unknown `solver_options` {bad}; expected some of {_SOLVER_OPTIONS}")
+        object.__setattr__(self, "solver_options", opts)
 
     # ------------------------------------------------------------ construction
     @classmethod
@@ -165,13 +177,15 @@ class OrbitSensor(SensorBase):
         m = self.model
         G = self.frame.enu2ecef(p)
 
+        opts = self.solver_options
+
         def solve():
-            pr = m.project_ecef(G, margin_rows=self.margin_rows, full_output=True)
+            pr = m.project_ecef(G, margin_rows=self.margin_rows, full_output=True, **opts)
             return (np.asarray(pr.col, float).reshape(-1), np.asarray(pr.row, float).reshape(-1),
                     np.asarray(pr.status, np.int64).reshape(-1))
 
         def jac(sel):  # one line-time solve per call
-            c, r, Jg, Jt = m.project_jacobians_ecef(G[sel], margin_rows=self.margin_rows)
+            c, r, Jg, Jt = m.project_jacobians_ecef(G[sel], margin_rows=self.margin_rows, **opts)
             return (c, r, *self._ecef_chain(Jg, Jt))
 
         return self._project_by_status(p.shape[0], jacobians, solve, jac, OrbitError)

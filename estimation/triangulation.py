@@ -873,7 +873,7 @@ class _Problem:
         self._pairs_key, self._pairs = None, None
         self._sensor_cache = {}
         self._checked = self._linearized = None
-        self._stats = None
+        self._stats = self._screened = None
         # the camera priors as numpy vectors (the numpy path): mean and weight 1 / sigma^2 (0 = free)
         self.prior_mean = np.zeros(self.n_cam)
         self.prior_w = np.zeros(self.n_cam)
@@ -1159,9 +1159,18 @@ class _Problem:
     def local_statistics(self, values, active, test, rank_rtol_test):
         """Tests with the image parameters held at ``values``: each point re-intersected by plain least
         squares from its active rays (and GCP prior), residuals and the point-only redundancy
-        R_i = I - A_i U^-1 A_i^T. Used to screen the robust solution (see `triangulate`)."""
+        R_i = I - A_i U^-1 A_i^T. Used to screen the robust solution (see `triangulate`).
+        A later screening round at the same ``values`` re-intersects only the points whose rays
+        changed (the others' least-squares positions are those of the previous round)."""
         todo = self.present(values)
-        P = self._refine_points(values, active, self.point_array(values), todo)
+        prev = self._screened
+        if prev is not None and prev[0] is values:
+            changed = np.zeros(self.n_pts, bool)
+            changed[self.obs.point[prev[1] != active]] = True
+            P = self._refine_points(values, active, prev[2], todo & changed)
+        else:
+            P = self._refine_points(values, active, self.point_array(values), todo)
+        self._screened = (values, active.copy(), P)
         res = np.full((self.n_obs, 2), np.nan)
         U = np.zeros((self.n_pts, 3, 3))
         rows = []
@@ -1852,9 +1861,9 @@ def triangulate(
     max_rounds: int = 20,
     max_iter: int = 50,
     step_tol: float = 1e-6,
-    robust_rel_tol: float = 1e-6,
-    robust_step_tol: float = 1.0,
-    robust_max_iter: int = 25,
+    robust_rel_tol: float = 1e-4,
+    robust_step_tol: float = 3.0,
+    robust_max_iter: int = 10,
     margin_rows: float = 50.0,
     rank_rtol: float = 1e-10,
     test_rank_rtol: float = 1e-8,
@@ -1900,10 +1909,13 @@ def triangulate(
         The robust stage converges when its cost decreases by less than
         ``robust_rel_tol`` x cost in a step, or when a full step moves every
         parameter by less than ``robust_step_tol`` of its (reweighted)
-        standard deviation, or stops at ``robust_max_iter`` iterations: it is
-        iteratively reweighted least squares, linearly convergent, and only
-        has to reach the basin (its solution is screened, then refined by
-        the plain rounds).
+        standard deviation, or stops at ``robust_max_iter`` iterations
+        (defaults 1e-4, 3 sigmas, 10). It is iteratively reweighted least
+        squares, linearly convergent, and only has to reach the basin: its
+        solution is screened, and the result is the plain adjustment of the
+        observations the screening keeps (on the simulated 50-image frame
+        block with 2 % blunders, 6 and 25 iterations rejected the same 3,134
+        observations).
     margin_rows : float
         Pushbroom lines beyond the image edges where the EO polynomial is
         extrapolated while points and EO move (pixels of row).

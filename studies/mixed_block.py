@@ -350,7 +350,7 @@ def make_mixed_block(seed, *, n_tie=300, n_gcp=8, n_check=15, blunder_rate=0.07,
     """
     from estimation.refinement import BlockObservations, BlockPoints
     from estimation.triangulation import Block, BlockImage
-    from factors import metres_per_degree
+    from .scenes import survey_gcps
     from studies.scenes import terrain
 
     t0 = time.perf_counter()
@@ -433,16 +433,7 @@ def make_mixed_block(seed, *, n_tie=300, n_gcp=8, n_check=15, blunder_rate=0.07,
         orow[k] += size * np.sin(ang)
     # --- GCP coordinates surveyed with their stated covariance; tie points unknown
     lon, lat, h = frame.enu2geodetic(Pt)
-    lon, lat, h = np.array(lon, float), np.array(lat, float), np.array(h, float)
-    cov = np.zeros((len(Pt), 3, 3))
-    g = role == "gcp"
-    if g.any():
-        d = gcp_sigma_m * rng.standard_normal((int(g.sum()), 3))
-        m_lon, m_lat = metres_per_degree(lat[g], h[g])
-        lon[g] += d[:, 0] / m_lon
-        lat[g] += d[:, 1] / m_lat
-        h[g] += d[:, 2]
-        cov[g] = np.eye(3) * gcp_sigma_m**2
+    lon, lat, h, cov = survey_gcps(lon, lat, h, role == "gcp", gcp_sigma_m, rng)
     tie = role == "tie"
     lon[tie] = lat[tie] = h[tie] = np.nan
     points = BlockPoints(tuple(f"{r[0]}{j}" for j, r in enumerate(role)), lon, lat, h, role, cov)

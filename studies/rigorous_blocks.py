@@ -364,7 +364,7 @@ def _build(kind, images, nominal, truth, frame, rng, *, n_points, n_gcp, n_check
     """Points, observations and the `Block` of a simulated block (see the module docstring)."""
     from estimation.refinement import BlockObservations, BlockPoints
     from estimation.triangulation import Block
-    from factors import metres_per_degree
+    from .scenes import survey_gcps
     from studies.scenes import terrain
 
     for name, v in (("n_points", n_points), ("n_gcp", n_gcp), ("n_check", n_check)):
@@ -453,16 +453,7 @@ def _build(kind, images, nominal, truth, frame, rng, *, n_points, n_gcp, n_check
         obs_px[k] += size_px[:, None] * np.column_stack([np.cos(ang), np.sin(ang)])
     # --- points: GCPs surveyed with their stated covariance, check points exact, tie points unknown
     lon_t, lat_t, h_t = (np.asarray(a, float) for a in frame.enu2geodetic(Pt))
-    lon, lat, h = lon_t.copy(), lat_t.copy(), h_t.copy()
-    cov = np.zeros((N, 3, 3))
-    g = role == "gcp"
-    if g.any() and gcp_sigma_m > 0:
-        d = gcp_sigma_m * rng.standard_normal((int(g.sum()), 3))
-        m_lon, m_lat = metres_per_degree(lat[g], h[g])
-        lon[g] += d[:, 0] / m_lon
-        lat[g] += d[:, 1] / m_lat
-        h[g] += d[:, 2]
-        cov[g] = np.eye(3) * gcp_sigma_m**2
+    lon, lat, h, cov = survey_gcps(lon_t, lat_t, h_t, role == "gcp", gcp_sigma_m, rng)
     tie = role == "tie"
     lon[tie] = lat[tie] = h[tie] = np.nan
     ids = tuple([f"g{i}" for i in range(n_gcp)] + [f"c{i}" for i in range(n_check)]

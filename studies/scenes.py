@@ -240,6 +240,41 @@ def biased_rpc(model, shift_px):
                                line_off=model.line_off - float(shift_px[1]), inverse=None)
 
 
+def survey_gcps(lon_deg, lat_deg, h_m, is_gcp, sigma_m: float, rng: np.random.Generator):
+    """Surveyed GCP coordinates: the true ones perturbed by ``sigma_m`` metres per east, north, up axis.
+
+    Parameters
+    ----------
+    lon_deg, lat_deg, h_m : (N,) array_like
+        True coordinates, degrees and metres above the ellipsoid.
+    is_gcp : (N,) bool array_like
+        The points to perturb.
+    sigma_m : float
+        Survey sigma per axis, metres (0: exact, nothing drawn).
+    rng : numpy.random.Generator
+
+    Returns
+    -------
+    lon_deg, lat_deg, h_m : (N,) ndarray
+        Copies, perturbed at the GCPs.
+    cov_enu_m2 : (N, 3, 3) ndarray
+        ``sigma_m**2 I`` at the GCPs, zero elsewhere.
+    """
+    from factors import metres_per_degree
+
+    lon, lat, h = (np.array(a, dtype=float) for a in (lon_deg, lat_deg, h_m))
+    g = np.asarray(is_gcp, bool)
+    cov = np.zeros((lon.size, 3, 3))
+    if sigma_m > 0 and g.any():
+        m_lon, m_lat = metres_per_degree(lat[g], h[g])
+        d = sigma_m * rng.standard_normal((int(g.sum()), 3))
+        lon[g] += d[:, 0] / m_lon
+        lat[g] += d[:, 1] / m_lat
+        h[g] += d[:, 2]
+        cov[g] = np.eye(3) * sigma_m**2
+    return lon, lat, h, cov
+
+
 def rpc_block(models, rng, *, n_gcp: int, n_check: int, n_tie: int, sigma_px: float, gcp_sigma_m: float = 0.0):
     """A simulated block over the common footprint of ``models`` (the truth).
 
@@ -248,21 +283,11 @@ def rpc_block(models, rng, *, n_gcp: int, n_check: int, n_tie: int, sigma_px: fl
     perturbed by ``gcp_sigma_m`` per axis (their stated covariance).
     """
     from estimation.refinement import BlockObservations, BlockPoints
-    from factors import metres_per_degree
 
     n = n_gcp + n_check + n_tie
     sc = rpc_scene(models, n, rng)
     role = np.array(["gcp"] * n_gcp + ["check"] * n_check + ["tie"] * n_tie, dtype=object)
-    lon, lat, h = sc.lon_deg.copy(), sc.lat_deg.copy(), sc.h_m.copy()
-    cov = np.zeros((n, 3, 3))
-    if gcp_sigma_m > 0:
-        g = role == "gcp"
-        m_lon, m_lat = metres_per_degree(lat[g], h[g])
-        d = gcp_sigma_m * rng.standard_normal((int(g.sum()), 3))
-        lon[g] += d[:, 0] / m_lon
-        lat[g] += d[:, 1] / m_lat
-        h[g] += d[:, 2]
-        cov[g] = np.eye(3) * gcp_sigma_m**2
+    lon, lat, h, cov = survey_gcps(sc.lon_deg, sc.lat_deg, sc.h_m, role == "gcp", gcp_sigma_m, rng)
     M = len(models)
     col, row = sc.noisy(sigma_px, rng)
     pts = BlockPoints(tuple(f"{r[0]}{i}" for i, r in enumerate(role)), lon, lat, h, role, cov)

@@ -10,7 +10,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["accumulate_rays", "ray_gains"]
+__all__ = ["accumulate_rays", "back_substitute", "pair_covariances", "ray_gains", "ray_redundancy",
+           "reduce_gradient", "reduce_pairs_blocked"]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -54,28 +55,6 @@ def ray_gains(Uinv, pts, Y, G):  # pragma: no cover (compiled)
         for r in range(3):
             for c in range(d):
                 G[i, r, c] = Uinv[p, r, 0] * Y[i, 0, c] + Uinv[p, r, 1] * Y[i, 1, c] + Uinv[p, r, 2] * Y[i, 2, c]
-
-
-@numba.njit(cache=True, nogil=True)
-def reduce_pairs(Y, G, ray_img, cols, dims, K, L, S):  # pragma: no cover (compiled)
-    """S -= sum over ray pairs (k, l) of one point of Y_k' G_l on (cols of image(k), cols of image(l)).
-
-    Y, G (R, 3, dmax) per ray (padded); ray_img (R,); cols (M, dmax), dims (M,); K, L (P,)
-    the pairs with k <= l in the ray order of a point (each unordered pair once; for k != l
-    its transpose is added too).
-    """
-    for q in range(K.shape[0]):
-        k, l = K[q], L[q]
-        a, b = ray_img[k], ray_img[l]
-        da, db = dims[a], dims[b]
-        for i in range(da):
-            ci = cols[a, i]
-            for j in range(db):
-                v = Y[k, 0, i] * G[l, 0, j] + Y[k, 1, i] * G[l, 1, j] + Y[k, 2, i] * G[l, 2, j]
-                cj = cols[b, j]
-                S[ci, cj] -= v
-                if k != l:
-                    S[cj, ci] -= v
 
 
 @numba.njit(cache=True, nogil=True)
@@ -146,9 +125,12 @@ def pair_covariances(G, ray_img, ray_pt, cols, dims, K, L, Scc, cov, cross, want
 
 @numba.njit(cache=True, nogil=True)
 def reduce_pairs_blocked(Y, G, ray_img, cols, dims, K, L, S):  # pragma: no cover (compiled)
-    """`reduce_pairs` accumulated per pair of images in contiguous blocks, then added to S once.
+    """S -= sum over ray pairs (k, l) of one point of Y_k' G_l on (cols of image(k), cols of image(l)).
 
-    Same result; the scattered updates of S per ray pair become contiguous ones.
+    Y, G (R, 3, dmax) per ray (padded); ray_img (R,); cols (M, dmax), dims (M,); K, L (P,)
+    the pairs with k <= l in the ray order of a point (each unordered pair once; for
+    different images the transpose block is added too). Accumulated per pair of images in
+    contiguous blocks, then added to S once (scattered updates of S per pair were slower).
     """
     M = cols.shape[0]
     dmax = Y.shape[2]

@@ -37,7 +37,7 @@ import scipy.linalg
 from ._block_kernels import (back_substitute, pair_covariances, ray_gains, ray_redundancy, reduce_gradient,
                              reduce_pairs_blocked)
 
-__all__ = ["ImageRows", "ReducedSystem", "inv_sym3", "ray_pairs", "scatter_add"]
+__all__ = ["ImageRows", "ReducedSystem", "inv_sym3", "ray_pairs"]
 
 
 def inv_sym3(U) -> np.ndarray:
@@ -60,18 +60,6 @@ def inv_sym3(U) -> np.ndarray:
     out[:, 1, 2] = out[:, 2, 1] = (b * c - a * e) * r
     out[:, 2, 2] = (a * d - b * b) * r
     return out
-
-
-def scatter_add(idx, values, n) -> np.ndarray:
-    """sum of ``values`` (k, ...) by row index ``idx`` (k,) into (n, ...) (np.add.at by bincount, ~3x faster)."""
-    idx = np.asarray(idx)
-    values = np.asarray(values, float)
-    tail = values.shape[1:]
-    flat = values.reshape(values.shape[0], -1)
-    out = np.empty((n, flat.shape[1]))
-    for c in range(flat.shape[1]):
-        out[:, c] = np.bincount(idx, weights=flat[:, c], minlength=n)
-    return out.reshape((n,) + tail)
 
 
 @dataclass

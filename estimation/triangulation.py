@@ -1276,17 +1276,10 @@ class _Problem:
         return {"res": res, "rows": rows, "U": U, "N": N, "gp": gp, "gc": gc, "var": var_pts}
 
     # ------------------------------------------------------------ the Schur backend
-    def _split(self, cam_vec, pt_vec, var) -> gtsam.VectorValues:
-        out = gtsam.VectorValues()
-        for j, k in enumerate(self.cam_keys):
-            out.insert(k, np.asarray(cam_vec[self.cam_offsets[j]:self.cam_offsets[j + 1]], float))
-        for i in np.flatnonzero(var):
-            out.insert(self.point_keys[i], np.asarray(pt_vec[i], float))
-        return out
-
     def schur_system(self, values, active, estimator, cam_priors):
-        """The Gauss-Newton system at ``values`` solved by eliminating the 3 x 3 point blocks in numpy
-        (`_SchurSystem`: ``optimize()`` and ``gradientAtZero()`` as a GaussianFactorGraph offers)."""
+        """The Gauss-Newton system at ``values`` (a `BlockState`) solved by eliminating the 3 x 3 point
+        blocks in numpy (`_SchurSystem`: ``optimize()`` and ``gradientAtZero()`` as a
+        GaussianFactorGraph offers, as `BlockDelta` steps)."""
         hit, lin = self._checked, self._linearized
         self._checked = self._linearized = None
 
@@ -1299,10 +1292,8 @@ class _Problem:
             nb = lin[3] if same(lin) else self.normal_blocks(values, active, cam_priors, estimator)
             red = self.reduced(nb, check=False)
         dc, dp = red.solve()
-        if isinstance(values, BlockState):
-            var = nb["var"]
-            return _SchurSystem(BlockDelta(dc, dp, var), BlockDelta(nb["gc"], nb["gp"], var))
-        return _SchurSystem(self._split(dc, dp, nb["var"]), self._split(nb["gc"], nb["gp"], nb["var"]))
+        var = nb["var"]
+        return _SchurSystem(BlockDelta(dc, dp, var), BlockDelta(nb["gc"], nb["gp"], var))
 
     def marginals(self, values, active, priors, cam_priors):
         """Marginal covariances at ``values``: ``gtsam.Marginals`` of the linear system, or the Schur

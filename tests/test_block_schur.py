@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from estimation.block_schur import ImageRows, ReducedSystem, inv_sym3, scatter_add
+from estimation.block_schur import ImageRows, ReducedSystem, inv_sym3
 
 
 def _random_block(seed):
@@ -95,18 +95,13 @@ def test_step_and_covariances_equal_the_dense_solution(seed):
     np.testing.assert_allclose(-red.point_gains(p) @ red.Scc, Cov[q:q + 3, nv:], rtol=1e-9, atol=1e-12)
 
 
-def test_closed_form_inverse_and_scatter():
+def test_closed_form_inverse():
     rng = np.random.default_rng(5)
     X = rng.normal(size=(100, 3, 3))
     U = X @ np.swapaxes(X, -1, -2) + 1e-3 * np.eye(3)
     np.testing.assert_allclose(inv_sym3(U), np.linalg.inv(U), rtol=1e-9, atol=1e-9)
     with pytest.raises(np.linalg.LinAlgError):
         inv_sym3(np.zeros((2, 3, 3)))
-    idx = rng.integers(0, 7, 50)
-    v = rng.normal(size=(50, 2, 3))
-    ref = np.zeros((7, 2, 3))
-    np.add.at(ref, idx, v)
-    np.testing.assert_allclose(scatter_add(idx, v, 7), ref, rtol=1e-13, atol=1e-13)
 
 
 @pytest.mark.parametrize("seed", [0, 3])

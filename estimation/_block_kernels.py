@@ -79,11 +79,12 @@ def back_substitute(G, dc, ray_img, ray_pt, cols, dims, out):  # pragma: no cove
 
 
 @numba.njit(cache=True, nogil=True)
-def pair_covariances(G, ray_img, ray_pt, cols, dims, K, L, Scc, cov, cross, want_cross):  # pragma: no cover
+def pair_covariances(G, ray_img, ray_pt, dims, K, L, SB, cov, cross, want_cross):  # pragma: no cover
     """Point covariances and ray cross covariances from Scc = S^-1.
 
-    cov[point] += G_k Scc[a, b] G_l' (+ its transpose for k != l), for every pair;
-    when ``want_cross``: cross (R, 3, dmax)[l] -= G_k Scc[a, b] and, k != l,
+    SB (M, M, dmax, dmax): the blocks Scc[cols of a, cols of b] (contiguous: the loops read
+    rows of them). cov[point] += G_k Scc[a, b] G_l' (+ its transpose for k != l), for every
+    pair; when ``want_cross``: cross (R, 3, dmax)[l] -= G_k Scc[a, b] and, k != l,
     cross[k] -= G_l Scc[b, a] (Sigma_pc of each ray's point with its own image's columns).
     """
     dmax = G.shape[2]
@@ -96,11 +97,11 @@ def pair_covariances(G, ray_img, ray_pt, cols, dims, K, L, Scc, cov, cross, want
         # H = G_k Scc[a, b]  (3 x db)
         for t in range(3):
             for j in range(db):
-                acc = 0.0
-                cj = cols[b, j]
-                for i in range(da):
-                    acc += G[k, t, i] * Scc[cols[a, i], cj]
-                H[t, j] = acc
+                H[t, j] = 0.0
+            for i in range(da):
+                g = G[k, t, i]
+                for j in range(db):
+                    H[t, j] += g * SB[a, b, i, j]
         for t in range(3):
             for u in range(3):
                 acc = 0.0
@@ -113,13 +114,12 @@ def pair_covariances(G, ray_img, ray_pt, cols, dims, K, L, Scc, cov, cross, want
             for t in range(3):
                 for j in range(db):
                     cross[l, t, j] -= H[t, j]
-            if k != l:
+            if k != l:  # Scc[b, a][j, i] = Scc[a, b][i, j]
                 for t in range(3):
                     for i in range(da):
                         acc = 0.0
-                        ci = cols[a, i]
                         for j in range(db):
-                            acc += G[l, t, j] * Scc[cols[b, j], ci]
+                            acc += G[l, t, j] * SB[a, b, i, j]
                         cross[k, t, i] -= acc
 
 
@@ -161,13 +161,13 @@ def reduce_pairs_blocked(Y, G, ray_img, cols, dims, K, L, S):  # pragma: no cove
 
 
 @numba.njit(cache=True, nogil=True)
-def ray_redundancy(A_pt, A_cam, rows0, ray_img, ray_pt, cols, dim, cov_pt, cross, Scc, out):  # pragma: no cover
+def ray_redundancy(A_pt, A_cam, rows0, ray_pt, dim, cov_pt, cross, Saa, out):  # pragma: no cover
     """R = I - A Sigma A' (2 x 2) of the rays rows0 .. rows0 + n of one image.
 
-    A = [A_pt (2 x 3), A_cam (2 x d)]; Sigma = [[cov_pt[p], cross[k]], [cross[k]', Scc[cols, cols]]].
+    A = [A_pt (2 x 3), A_cam (2 x d)]; Sigma = [[cov_pt[p], cross[k]], [cross[k]', Saa]] with
+    Saa (d, d) the image's own block of Scc.
     """
     n = A_pt.shape[0]
-    a = ray_img[rows0] if n > 0 else 0
     d = dim
     T = np.empty((2, 3 + d))  # A Sigma
     for i in range(n):
@@ -185,9 +185,8 @@ def ray_redundancy(A_pt, A_cam, rows0, ray_img, ray_pt, cols, dim, cov_pt, cross
                 acc = 0.0
                 for t in range(3):
                     acc += A_pt[i, r, t] * cross[k, t, c]
-                cc = cols[a, c]
                 for t in range(d):
-                    acc += A_cam[i, r, t] * Scc[cols[a, t], cc]
+                    acc += A_cam[i, r, t] * Saa[t, c]
                 T[r, 3 + c] = acc
         for r in range(2):
             for s in range(2):

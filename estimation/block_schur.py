@@ -206,8 +206,8 @@ class ReducedSystem:
         if self._cov is None:
             cov = self.Uinv.copy()
             cross = np.zeros_like(self.G)
-            pair_covariances(self.G, self.ray_img, self.ray_pt, self.cols, self.dims, self.K, self.L,
-                             np.ascontiguousarray(self.Scc), cov, cross, True)
+            SB = np.ascontiguousarray(self.Scc[self.cols[:, None, :, None], self.cols[None, :, None, :]])
+            pair_covariances(self.G, self.ray_img, self.ray_pt, self.dims, self.K, self.L, SB, cov, cross, True)
             cov[~self.var] = 0.0
             self._cov = (0.5 * (cov + np.swapaxes(cov, -1, -2)), cross)
         return self._cov
@@ -236,7 +236,7 @@ class ReducedSystem:
         for a, r in enumerate(self.rows):
             R = np.empty((r.obs.size, 2, 2))
             ray_redundancy(np.ascontiguousarray(r.A_pt), np.ascontiguousarray(r.A_cam), int(self.offsets[a]),
-                           self.ray_img, self.ray_pt, self.cols, int(self.dims[a]), cov, cross, Scc, R)
+                           self.ray_pt, int(self.dims[a]), cov, cross, np.ascontiguousarray(Scc[np.ix_(r.cols, r.cols)]), R)
             out.append(R)
         return out
 

@@ -237,3 +237,29 @@ def test_bench_rigorous_blocks_full(tmp_path):
             assert lo < a["check_nees"] < hi, (r["kind"], run, a)
         if "gtsam_native" in r:
             assert r["gtsam_native"]["max_point_diff_sigma"] < 1e-2
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind,size", [("frame", (8, 2000, 40)), ("pushbroom", (6, 2000, 40)),
+                                       ("ephemeris", (3, 2000, 40))])
+def test_schur_equals_gtsam_on_2000_points(kind, size):
+    """Issue 15's agreement target: on a 2,000-point block of each rigorous kind, the Schur backend
+    (pairs of rays, compiled kernels) and the GTSAM backend (JacobianFactors eliminated by GTSAM,
+    gtsam.Marginals) give the same estimates within 1e-6 of their sd and the same covariances
+    within 1e-6 of the largest entry (image parameters jointly, every point's 3 x 3)."""
+    from estimation import triangulate
+    from studies import rigorous_blocks as rb
+
+    n_img, n_pts, n_gcp = size
+    blk = getattr(rb, f"simulate_{kind}_block")(n_img, n_pts, n_gcp, seed=3, n_check=10).block
+    kw = dict(robust=None, snooping_alpha=None)
+    g, s = triangulate(blk, backend="gtsam", **kw), triangulate(blk, backend="schur", **kw)
+    sd = np.sqrt(np.diag(g.cov_params))
+    np.testing.assert_array_less(np.abs(s.params - g.params), 1e-6 * sd)
+    np.testing.assert_allclose(s.cov_params, g.cov_params, rtol=0, atol=1e-6 * np.abs(g.cov_params).max())
+    ok = np.isfinite(g.points_cov_enu_m2).all(axis=(1, 2)) & (np.abs(g.points_cov_enu_m2).sum(axis=(1, 2)) > 0)
+    C = g.points_cov_enu_m2[ok]
+    rel = np.abs(s.points_cov_enu_m2[ok] - C).max(axis=(1, 2)) / np.abs(C).max(axis=(1, 2))
+    assert rel.max() < 1e-6, rel.max()
+    d = np.abs(s.points_enu_m[ok] - g.points_enu_m[ok]) / np.sqrt(np.diagonal(g.points_cov_enu_m2[ok], axis1=1, axis2=2))
+    assert np.nanmax(d) < 1e-6, np.nanmax(d)

@@ -57,16 +57,19 @@ The graph is that of the factor factory over the interface (`build_graph`:
 `factors.sensor_factors.sensor_factor`, `sensor_prior_factor`,
 `gcp_prior_factor`). The default ``solver="batch"`` linearises the same
 factors in one vectorised call per image (`Sensor.project_jacobians`) and
-solves the linear system with one of two backends: ``"gtsam"`` hands GTSAM
-the JacobianFactors (point, image, IO: at most 3 keys) for elimination and
-takes covariances from ``gtsam.Marginals``; ``"schur"`` eliminates the 3 x 3
-point blocks in numpy, solves the reduced camera system by Cholesky and takes
-covariances from the Schur formulas. ``solver="graph"`` linearises the
-CustomFactor graph itself. All use the same Gauss-Newton iteration with step
-halving; on the test blocks they agree to 1e-9 of the parameters' standard
-deviations. Redundancy numbers come from the same Schur complement, dense in
-the image parameters: O(points x image parameters^2), meant for blocks of
-hundreds to a few thousand points.
+solves the linear system with one of two backends: ``"schur"`` (default)
+eliminates the 3 x 3 point blocks from the pairs of rays of each point
+(`estimation.block_schur`, compiled kernels), solves the reduced camera
+system by Cholesky and takes every covariance and redundancy number from
+that factorisation, restricted to each point's own images (cost grows as
+points x (rays x parameters per image)^2); the parameters then live in
+arrays (`estimation.block_state`), not in ``gtsam.Values``. ``"gtsam"`` hands
+GTSAM the JacobianFactors (point, image, IO: at most 3 keys) for
+elimination and takes covariances from ``gtsam.Marginals``: the cross-check.
+``solver="graph"`` linearises the CustomFactor graph itself. All use the
+same Gauss-Newton iteration with step halving; they agree to 1e-6 of the
+parameters' standard deviations or better (tests on 2,000-point blocks of
+every kind). Redundancy numbers always come from the Schur factorisation.
 
 After the adjustment each image's parameters are compared with what the data
 alone determine: combinations whose information from the observations is
@@ -1221,7 +1224,7 @@ class _Problem:
         Returns a dict with: res (K, 2) residuals (NaN inactive); rows, one
         `estimation.block_schur.ImageRows` per image with active observations; U (N, 3, 3);
         N_cc (C, C); gradients gp (N, 3) and gc (C,) of the cost at ``values``; var (N,) bool for
-        variable points with observations or priors. ``estimation``: robust reweighting (IRLS).
+        variable points with observations or priors. ``estimator``: robust reweighting (IRLS).
         Nothing of size points x camera columns is formed (`estimation.block_schur`).
         """
         P = self.point_array(values)

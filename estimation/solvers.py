@@ -15,23 +15,9 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
+from factors.errors import ConvergenceError
+
 __all__ = ["GNResult", "gauss_newton", "ConvergenceError", "marginal_information"]
-
-
-class ConvergenceError(RuntimeError):
-    """The iteration did not converge.
-
-    Attributes
-    ----------
-    iterations : int
-    error : float
-        Last value of the graph's error (0.5 sum of squared whitened residuals).
-    """
-
-    def __init__(self, message, iterations, error):
-        super().__init__(message)
-        self.iterations = iterations
-        self.error = error
 
 
 @dataclass(frozen=True)

@@ -342,8 +342,8 @@ def gauss_newton_arrays(
 
     Raises
     ------
-    estimation.solvers.ConvergenceError
-        When ``max_iter`` is reached and ``raise_on_failure``.
+    factors.errors.ConvergenceError
+        When ``max_iter`` is reached and ``raise_on_failure`` (also ``estimation.solvers.ConvergenceError``).
     """
     x = np.array(x0, dtype=float)
     err = float(error(x))
@@ -377,7 +377,7 @@ def gauss_newton_arrays(
         if err <= abs_tol or decrease <= rel_tol * max(err, tiny):
             return GNArrays(x, it, err, True)
     if raise_on_failure:
-        from estimation.solvers import ConvergenceError
+        from .errors import ConvergenceError
 
         raise ConvergenceError(f"Gauss-Newton did not converge in {max_iter} iterations (error {err:.6g})",
                                int(max_iter), err)

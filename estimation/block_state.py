@@ -68,19 +68,6 @@ class BlockState:
         self.points = np.asarray(points, float)
         self.present = np.asarray(present, bool)
 
-    @classmethod
-    def from_values(cls, layout: BlockLayout, values: gtsam.Values, fixed_points: np.ndarray) -> "BlockState":
-        """From ``gtsam.Values`` (fixed points' rows from ``fixed_points`` (N, 3))."""
-        cam = np.concatenate([np.asarray(values.atVector(k), float) for k in layout.cam_keys]) \
-            if layout.cam_keys else np.zeros(0)
-        pts = np.array(fixed_points, float, copy=True)
-        present = np.zeros(len(layout.point_keys), bool)
-        for k, i in layout.point_row.items():
-            if values.exists(k):
-                pts[i] = values.atPoint3(k)
-                present[i] = True
-        return cls(layout, cam, pts, present)
-
     def to_values(self) -> gtsam.Values:
         v = gtsam.Values()
         for k, s in self.layout.cam_slice.items():
@@ -110,9 +97,6 @@ class BlockState:
         pts = self.points.copy()
         pts[self.present] += delta.points[self.present]
         return BlockState(self.layout, self.cam + delta.cam, pts, self.present.copy())
-
-    def copy(self) -> "BlockState":
-        return BlockState(self.layout, self.cam.copy(), self.points.copy(), self.present.copy())
 
     def present_points(self) -> np.ndarray:
         """(N, 3): the variable points present, NaN for absent ones, the known coordinates for fixed ones."""

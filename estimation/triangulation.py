@@ -893,10 +893,6 @@ class _Problem:
             return values.present & self.layout.variable
         return np.array([k is not None and values.exists(k) for k in self.point_keys], bool)
 
-    def state(self, values) -> BlockState:
-        """``values`` as a `BlockState` (the numpy path's parameters)."""
-        return values if isinstance(values, BlockState) else BlockState.from_values(self.layout, values, self.known_enu)
-
     def prior_error(self, values) -> float:
         """0.5 |whitened prior residuals|^2 of the camera and GCP priors at a `BlockState`."""
         d = values.cam - self.prior_mean
@@ -1176,6 +1172,7 @@ class _Problem:
         self._screened = (values, active.copy(), P)
         res = np.full((self.n_obs, 2), np.nan)
         U = np.zeros((self.n_pts, 3, 3))
+        g_unused = np.zeros((self.n_pts, 3))  # accumulate_rays also sums gradients; not needed here
         rows = []
         for m in range(len(self.images)):
             idx = self.by_image[m][active[self.by_image[m]]]
@@ -1186,7 +1183,7 @@ class _Problem:
             A = J[0] / self.sigma[idx][:, None, None]
             A[~todo[self.obs.point[idx]]] = 0.0  # fixed points: nothing to re-fit
             accumulate_rays(A, np.zeros((idx.size, 2, 0)), np.zeros((idx.size, 2)), self.obs.point[idx], U,
-                            np.zeros((self.n_pts, 3)), np.zeros((0, 0)), np.zeros(0), np.zeros((idx.size, 3, 0)))
+                            g_unused, np.zeros((0, 0)), np.zeros(0), np.zeros((idx.size, 3, 0)))
             rows.append((idx, A))
         for i, info in self.gcp_info.items():
             U[i] += info

@@ -116,6 +116,7 @@ from factors.sensors import SENSOR_KINDS, Sensor, make_sensor, partial_sigmas, s
 from .blunders import (
     REJECTION_SCHEMES,
     TESTS,
+    ObservationTests,
     RejectedObservation,
     observation_tests,
     robust_cost,
@@ -1077,7 +1078,7 @@ class _Problem:
         P = self.known_enu.copy()
         o = self.obs
         P_role = self.block.points.role
-        todo = np.array([self.point_keys[i] is not None and P_role[i] != "gcp" for i in range(self.n_pts)])
+        todo = np.array([k is not None for k in self.point_keys], bool) & (np.asarray(P_role) != "gcp")
         n_rays = np.bincount(o.point[active], minlength=self.n_pts)
         few = np.flatnonzero(todo & (n_rays < 2))
         if few.size:
@@ -1085,69 +1086,78 @@ class _Problem:
             raise ValueError(f"tie and check points need at least 2 image observations; {few.size} have fewer: "
                              f"{ids}")
         # start: the first ray of each point on the frame's horizontal plane (U = 0)
-        first = {}
-        for i in np.flatnonzero(active):
-            first.setdefault(int(o.point[i]), int(i))
-        starts = np.array([first[int(i)] for i in np.flatnonzero(todo)], int)
+        act = np.flatnonzero(active)
+        pts, at = np.unique(o.point[act], return_index=True)  # each point's first active ray
+        first = np.full(self.n_pts, -1)
+        first[pts] = act[at]
+        starts = first[np.flatnonzero(todo)]
         P[np.flatnonzero(todo)] = self._starts(starts)
         return self._refine_points(values, active, P, todo, max_iter=max_iter, tol_m=tol_m)
 
-    def safe_residuals(self, m, values, P, idx):
-        """Residuals (n, 2) of observations ``idx`` of image m at points P, NaN where a point cannot
-        be projected (outside the sensor's time range or domain, behind the camera)."""
-        return self.sensor_at(m, values).project(P).pixels - self.meas[idx]
-
-    def _point_costs(self, values, active, P, todo):
-        """Per point: sum of squared whitened residuals of its active rays (+ GCP prior); inf on failure."""
+    def _point_normals(self, values, active, P, busy, *, strict):
+        """Each point of ``busy`` alone, image parameters held at ``values``: its cost (sum of squared
+        whitened residuals of its active rays, plus its GCP prior; inf where a ray cannot be
+        projected or is not finite), normal matrix U (n_pts, 3, 3) and gradient g (n_pts, 3) of
+        half that cost, metres. ``strict``: a ray that cannot be projected raises
+        _ProjectionFailure instead (the starting values must be evaluable)."""
         o = self.obs
         c = np.zeros(self.n_pts)
+        U = np.zeros((self.n_pts, 3, 3))
+        g = np.zeros((self.n_pts, 3))
         for m in range(len(self.images)):
-            idx = self.by_image[m][active[self.by_image[m]] & todo[o.point[self.by_image[m]]]]
-            if idx.size:
-                r = self.safe_residuals(m, values, P[o.point[idx]], idx) / self.sigma[idx, None]
-                c += np.bincount(o.point[idx], np.where(np.isfinite(r).all(axis=1), np.sum(r**2, axis=1), np.inf),
-                                 minlength=self.n_pts)
+            idx = self.by_image[m][active[self.by_image[m]] & busy[o.point[self.by_image[m]]]]
+            if idx.size == 0:
+                continue
+            if strict:
+                r, J = self.image_rows(m, values, P[o.point[idx]], idx, True)
+                Jp = J[0]
+            else:
+                pr = self.sensor_at(m, values).project_jacobians(P[o.point[idx]])
+                r, Jp = pr.pixels - self.meas[idx], pr.J_point
+                bad = (pr.status != 0) | ~np.isfinite(r).all(axis=1) | ~np.isfinite(Jp).all(axis=(1, 2))
+                if bad.any():
+                    c[o.point[idx[bad]]] = np.inf
+                    keep = ~bad
+                    idx, r, Jp = idx[keep], r[keep], Jp[keep]
+            s = self.sigma[idx]
+            A = np.ascontiguousarray(Jp / s[:, None, None])
+            b = np.ascontiguousarray(r / s[:, None])
+            n = idx.size
+            accumulate_rays(A, np.zeros((n, 2, 0)), b, o.point[idx], U, g, np.zeros((0, 0)), np.zeros(0),
+                            np.zeros((n, 3, 0)))
+            c += np.bincount(o.point[idx], np.sum(b**2, axis=1), minlength=self.n_pts)
         for i, info in self.gcp_info.items():
-            d = P[i] - self.known_enu[i]
-            c[i] += d @ info @ d
-        return c
+            if busy[i]:
+                d = P[i] - self.known_enu[i]
+                U[i] += info
+                g[i] += info @ d
+                c[i] += d @ info @ d
+        return c, U, g
 
     def _refine_points(self, values, active, P, todo, *, max_iter=50, tol_m=1e-5):
         """Levenberg-Marquardt on each point of ``todo`` alone (image parameters held at ``values``),
         GCP priors included; all points at once, with a damping per point (a pair of nearly parallel
-        rays makes a plain Gauss-Newton step of kilometres from a poor start)."""
-        o = self.obs
+        rays makes a plain Gauss-Newton step of kilometres from a poor start). One projection with
+        Jacobians per ray and iteration: the trial's evaluation is also the next linearisation."""
         P = P.copy()
         lam = np.full(self.n_pts, 1e-4)
         busy = todo.copy()  # points still iterating
-        cost = self._point_costs(values, active, P, busy)
+        cost, U, g = self._point_normals(values, active, P, busy, strict=True)
         for _ in range(int(max_iter)):
-            U = np.zeros((self.n_pts, 3, 3))
-            g = np.zeros((self.n_pts, 3))
-            for m in range(len(self.images)):
-                idx = self.by_image[m][active[self.by_image[m]] & busy[o.point[self.by_image[m]]]]
-                if idx.size == 0:
-                    continue
-                r, J = self.image_rows(m, values, P[o.point[idx]], idx, True)
-                s = self.sigma[idx]
-                A = J[0] / s[:, None, None]
-                accumulate_rays(A, np.zeros((idx.size, 2, 0)), np.ascontiguousarray(r / s[:, None]), o.point[idx], U, g,
-                                np.zeros((0, 0)), np.zeros(0), np.zeros((idx.size, 3, 0)))
-            for i, info in self.gcp_info.items():
-                if busy[i]:
-                    U[i] += info
-                    g[i] += info @ (P[i] - self.known_enu[i])
             sel = np.flatnonzero(busy)
             D = np.diagonal(U[sel], axis1=1, axis2=2)
             A = U[sel] + (lam[sel, None] * np.maximum(D, 1e-12))[:, :, None] * np.eye(3)
             dx = np.zeros((self.n_pts, 3))
             dx[sel] = -np.linalg.solve(A, g[sel][..., None])[..., 0]
             trial = P + dx
-            c_new = self._point_costs(values, active, trial, busy)
+            c_new, U_new, g_new = self._point_normals(values, active, trial, busy, strict=False)
             small = busy & (np.abs(dx).max(axis=1) <= tol_m)
-            take = busy & ((c_new <= cost) | small)  # a step that small is below the cost's noise
+            # a step that small is below the cost's noise: taken if the trial can be evaluated
+            take = busy & ((c_new <= cost) | (small & np.isfinite(c_new)))
             P[take] = trial[take]
             cost[take] = c_new[take]
+            U[take] = U_new[take]
+            g[take] = g_new[take]
             lam[take] = np.maximum(lam[take] / 10.0, 1e-12)
             lam[busy & ~take] *= 10.0
             busy &= ~small & (lam < 1e12)
@@ -1159,23 +1169,31 @@ class _Problem:
         """Tests with the image parameters held at ``values``: each point re-intersected by plain least
         squares from its active rays (and GCP prior), residuals and the point-only redundancy
         R_i = I - A_i U^-1 A_i^T. Used to screen the robust solution (see `triangulate`).
-        A later screening round at the same ``values`` re-intersects only the points whose rays
-        changed (the others' least-squares positions are those of the previous round)."""
+        A later screening round at the same ``values`` recomputes only the points whose rays
+        changed: the others' positions, residuals, redundancy blocks and tests are those of the
+        previous round (each depends on its own point's rays alone), so the result is the same as
+        a full recomputation."""
         todo = self.present(values)
         prev = self._screened
-        if prev is not None and prev[0] is values:
-            changed = np.zeros(self.n_pts, bool)
-            changed[self.obs.point[prev[1] != active]] = True
-            P = self._refine_points(values, active, prev[2], todo & changed)
+        n = self.n_obs
+        if prev is not None and prev[0] is values and prev[3] == (test, rank_rtol_test):
+            redo = np.zeros(self.n_pts, bool)
+            redo[self.obs.point[prev[1] != active]] = True
+            P = self._refine_points(values, active, prev[2], todo & redo)
+            res, Rb = prev[4].copy(), prev[5].copy()
+            full = {k: v.copy() for k, v in prev[6].items()}
         else:
+            redo = np.ones(self.n_pts, bool)
             P = self._refine_points(values, active, self.point_array(values), todo)
-        self._screened = (values, active.copy(), P)
-        res = np.full((self.n_obs, 2), np.nan)
+            res = np.full((n, 2), np.nan)
+            Rb = np.full((n, 2, 2), np.nan)
+            full = {"statistic": np.zeros(n), "dof": np.zeros(n, int), "log_p": np.zeros(n),
+                    "redundancy": np.zeros(n), "w": np.zeros((n, 2))}
         U = np.zeros((self.n_pts, 3, 3))
         g_unused = np.zeros((self.n_pts, 3))  # accumulate_rays also sums gradients; not needed here
         rows = []
         for m in range(len(self.images)):
-            idx = self.by_image[m][active[self.by_image[m]]]
+            idx = self.by_image[m][active[self.by_image[m]] & redo[self.obs.point[self.by_image[m]]]]
             if idx.size == 0:
                 continue
             r, J = self.image_rows(m, values, P[self.obs.point[idx]], idx, True)
@@ -1188,27 +1206,36 @@ class _Problem:
         for i, info in self.gcp_info.items():
             U[i] += info
         Uinv = np.zeros_like(U)
+        inv = todo & redo
         try:
-            Uinv[todo] = inv_sym3(U[todo])
+            Uinv[inv] = inv_sym3(U[inv])
         except np.linalg.LinAlgError:
-            Uinv[todo] = np.linalg.inv(U[todo])
-        Rb = np.full((self.n_obs, 2, 2), np.nan)
+            Uinv[inv] = np.linalg.inv(U[inv])
         for idx, A in rows:
             Q = A @ Uinv[self.obs.point[idx]] @ np.swapaxes(A, -1, -2)
             Rb[idx] = np.eye(2) - 0.5 * (Q + np.swapaxes(Q, -1, -2))
+        res[~active] = np.nan
+        Rb[~active] = np.nan
+        sub = np.flatnonzero(active & redo[self.obs.point])
+        t = observation_tests(res[sub] / self.sigma[sub, None], Rb[sub], test=test, rank_rtol=rank_rtol_test)
+        for k in full:
+            full[k][sub] = getattr(t, k)
+        self._screened = (values, active.copy(), P, (test, rank_rtol_test), res, Rb, full)
         act = np.flatnonzero(active)
-        tests = observation_tests(res[act] / self.sigma[act, None], Rb[act], test=test, rank_rtol=rank_rtol_test)
-        return res, Rb, act, tests
+        tests = ObservationTests(full["statistic"][act], full["dof"][act], np.exp(full["log_p"][act]),
+                                 full["log_p"][act], full["redundancy"][act], full["w"][act], test)
+        return res.copy(), Rb.copy(), act, tests
 
     def _starts(self, obs_idx):
-        """The rays of observations ``obs_idx`` at the frame origin's height, one vectorised localisation
-        per image (zeros where a ray fails)."""
+        """The rays of observations ``obs_idx`` on the plane U = 0 of the frame (the origin's height),
+        one vectorised localisation per image (zeros where a ray fails)."""
         out = np.zeros((obs_idx.size, 3))
         img = self.obs.image[obs_idx]
         for m in np.unique(img):
             sel = np.flatnonzero(img == m)
             c, r = self.meas[obs_idx[sel]].T
-            p, status = self.sensors[int(m)].localize(c, r, np.full(sel.size, self.frame.h_m))
+            # on the plane U = 0 itself (no curvature iterations: a start)
+            p, status = self.sensors[int(m)].localize(c, r, np.full(sel.size, self.frame.h_m), iterations=0)
             p = np.asarray(p, float).reshape(-1, 3)
             good = (np.asarray(status).reshape(-1) == 0) & np.all(np.isfinite(p), axis=1)
             out[sel[good]] = p[good]
@@ -1854,7 +1881,7 @@ def triangulate(
     step_tol: float = 1e-6,
     robust_rel_tol: float = 1e-4,
     robust_step_tol: float = 3.0,
-    robust_max_iter: int = 10,
+    robust_max_iter: int = 4,
     margin_rows: float = 50.0,
     rank_rtol: float = 1e-10,
     test_rank_rtol: float = 1e-8,
@@ -1901,12 +1928,15 @@ def triangulate(
         ``robust_rel_tol`` x cost in a step, or when a full step moves every
         parameter by less than ``robust_step_tol`` of its (reweighted)
         standard deviation, or stops at ``robust_max_iter`` iterations
-        (defaults 1e-4, 3 sigmas, 10). It is iteratively reweighted least
+        (defaults 1e-4, 3 sigmas, 4). It is iteratively reweighted least
         squares, linearly convergent, and only has to reach the basin: its
         solution is screened, and the result is the plain adjustment of the
-        observations the screening keeps (on the simulated 50-image frame
-        block with 2 % blunders, 6 and 25 iterations rejected the same 3,134
-        observations).
+        observations the screening keeps. Measured on simulated blocks with
+        2 % blunders of 5-50 px (`studies.rigorous_blocks`, 3 seeds each:
+        frame 20 images / 10,000 points, pushbroom 10 / 4,000, ephemeris
+        5 / 3,000), 3, 4, 5, 6 and 10 robust iterations found the same
+        blunders (96.2-96.9 %) with the same false alarms (0.14-0.16 %,
+        within one observation), and the same parameter and tie-point NEES.
     margin_rows : float
         Pushbroom lines beyond the image edges where the EO polynomial is
         extrapolated while points and EO move (pixels of row).

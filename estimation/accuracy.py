@@ -17,6 +17,8 @@ from each point's covariance under a Gaussian law:
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 __all__ = ["LE90_FACTOR", "rmse", "ce90_empirical", "le90_empirical", "ce90_predicted", "le90_predicted"]
@@ -46,12 +48,20 @@ def le90_predicted(var_up_m2) -> np.ndarray:
     return LE90_FACTOR * np.sqrt(np.asarray(var_up_m2, float))
 
 
+@functools.lru_cache(maxsize=8)
+def _gauss_legendre(n_nodes):
+    """Gauss-Legendre nodes and weights on [-1, 1] (read-only; computed once per ``n_nodes``)."""
+    x, w = np.polynomial.legendre.leggauss(n_nodes)
+    x.flags.writeable = w.flags.writeable = False
+    return x, w
+
+
 def _circular_prob(r, l1, l2, n_nodes=64):
     """P(l1 Z1^2 + l2 Z2^2 <= r^2): integral over z2 = zm sin(u), zm = r / sqrt(l2),
     which makes the integrand smooth (Gauss-Legendre in u); |z2| is cut at 9."""
     from scipy.special import erf
 
-    x, w = np.polynomial.legendre.leggauss(n_nodes)
+    x, w = _gauss_legendre(n_nodes)
     with np.errstate(divide="ignore"):
         zm = np.where(l2 > 0, r / np.sqrt(np.where(l2 > 0, l2, 1.0)), np.inf)
     umax = np.arcsin(np.minimum(1.0, 9.0 / zm))

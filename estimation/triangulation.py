@@ -1457,10 +1457,59 @@ class _SchurMarginals:
         return self._gain(a) @ self.Scc @ self._gain(b).T
 
     def jointMarginalCovariance(self, keys):  # noqa: N802 (GTSAM's name)
-        return self
+        return _SchurJoint(self, list(keys))
 
     def marginalCovariance(self, key):  # noqa: N802
         return self.at(key, key)
+
+
+class _SchurJoint:
+    """The joint covariance of some image and point keys, in one product (``at`` as GTSAM's
+    ``JointMarginal``).
+
+    With L_c the selection of an image's columns and L_p = -U_p^-1 W_p for a point (its gain),
+    Sigma_ab = L_a Scc L_b' (+ U_p^-1 when a and b are the same point): one (D, C) x (C, C) x
+    (C, D) product for D requested rows, where a pair-by-pair evaluation costs a (3, C) x (C, C)
+    product per pair (3.3 s for the 50 check points of a 50-image pushbroom block).
+    """
+
+    def __init__(self, marginals, keys):
+        self._m = marginals
+        self._pos = {}
+        cols, gains, off = [], [], 0
+        for k in keys:
+            if k in self._pos:
+                continue
+            t, a = marginals.where[k]
+            d = a.size if t == "c" else 3
+            self._pos[k] = (t, a, slice(off, off + d))
+            off += d
+            if t == "c":
+                cols.append(a)
+            else:
+                gains.append(k)
+        Scc = marginals.Scc
+        if not gains:  # image keys only: a sub-block of Scc
+            sel = np.concatenate(cols) if cols else np.zeros(0, int)
+            self._J = Scc[np.ix_(sel, sel)]
+            return
+        L = np.zeros((off, Scc.shape[0]))
+        for k, (t, a, sl) in self._pos.items():
+            if t == "c":
+                L[np.arange(sl.start, sl.stop), a] = 1.0
+            else:
+                L[sl] = -marginals._gain(a)
+        LS = L @ Scc
+        J = LS @ L.T
+        self._J = 0.5 * (J + J.T)
+
+    def at(self, ka, kb):
+        ta, a, sa = self._pos[ka]
+        tb, b, sb = self._pos[kb]
+        out = self._J[sa, sb].copy()
+        if ta == "p" and tb == "p" and a == b:
+            out += self._m.Uinv[a]
+        return out
 
 
 # ================================================================ the GTSAM graph
@@ -2246,9 +2295,14 @@ def _result(prob, block, values, active, priors, cam_priors, res, Rb, act, tests
         covs[have] = R @ C_frame @ np.swapaxes(R, -1, -2)
     # --- observations
     all_res = np.full((K, 2), np.nan)
+    st = prob._stats
+    need = np.ones(K, bool)
+    if st is not None and st[0] is values and np.array_equal(st[1], active):
+        all_res[active] = st[2]["res"][active]  # the last statistics' residuals, at these values
+        need = ~active
     for m in range(len(prob.images)):
         idx = prob.by_image[m]
-        idx = idx[np.all(np.isfinite(P_enu[block.observations.point[idx]]), axis=1)]
+        idx = idx[need[idx] & np.all(np.isfinite(P_enu[block.observations.point[idx]]), axis=1)]
         if idx.size:
             try:
                 all_res[idx] = prob.image_rows(m, values, P_enu[block.observations.point[idx]], idx, False)[0]
@@ -2270,7 +2324,9 @@ def _result(prob, block, values, active, priors, cam_priors, res, Rb, act, tests
     # --- variance factor
     n_unknowns = C + 3 * int(prob.present(values).sum())
     dof = 2 * used.size + prob.n_prior_rows() - n_unknowns
-    vtpv = 2.0 * prob.cost(values, active, None, priors)
+    # 2 x the cost at the solution (`_Problem.cost` without a robust estimator), from its residuals
+    prior_err = prob.prior_error(values) if isinstance(values, BlockState) else priors.error(values)
+    vtpv = float(np.sum((all_res[used] / prob.sigma[used, None]) ** 2)) + 2.0 * prior_err
     vf = vtpv / dof if dof > 0 else float("nan")
     # --- check points
     chk = np.flatnonzero((block.points.role == "check") & ok)

@@ -97,8 +97,12 @@ def undetermined_directions(information, names: Sequence[str], *, rel_tol: float
     if scales is None:
         d = np.sqrt(np.clip(np.diag(A), 0.0, None))
         scales = np.where(d > 0, 1.0 / np.where(d > 0, d, 1.0), 1.0)
-    D = np.diag(np.asarray(scales, float))
-    S = D @ (0.5 * (A + A.T)) @ D
+    d = np.asarray(scales, float)
+    S = d[:, None] * (0.5 * (A + A.T)) * d[None, :]
+    w = np.linalg.eigvalsh(S)  # eigenvalues alone first: the vectors only when some are small
+    top = max(float(w[-1]), np.finfo(float).tiny)
+    if not np.any(np.maximum(w, 0.0) / top < rel_tol):
+        return []
     w, V = np.linalg.eigh(S)
     top = max(float(w[-1]), np.finfo(float).tiny)
     out = []

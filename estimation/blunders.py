@@ -259,9 +259,8 @@ def observation_tests(v_w, R, *, test: str = "chi2", rank_rtol: float = 1e-8) ->
     ok = diag > rank_rtol
     w = np.where(ok, v / np.sqrt(np.where(ok, diag, 1.0)), 0.0)
     if test == "chi2":
-        lam, U = np.linalg.eigh(R)
+        lam, proj = _eig2_components(R, v)
         keep = lam > rank_rtol
-        proj = np.einsum("nij,ni->nj", U, v)  # components along the eigenvectors
         stat = np.sum(np.where(keep, proj**2 / np.where(keep, lam, 1.0), 0.0), axis=1)
         dof = keep.sum(axis=1)
         logp = np.where(dof > 0, _chi2_logsf(stat, np.maximum(dof, 1)), 0.0)
@@ -270,6 +269,21 @@ def observation_tests(v_w, R, *, test: str = "chi2", rank_rtol: float = 1e-8) ->
         dof = ok.any(axis=1).astype(int)
         logp = np.where(dof > 0, np.log(2.0) + norm.logsf(stat), 0.0)
     return ObservationTests(stat, dof.astype(int), np.exp(logp), logp, red, w, test)
+
+
+def _eig2_components(R, v):
+    """Eigenvalues (n, 2), ascending, of symmetric 2 x 2 matrices R (n, 2, 2) (lower triangle, as
+    ``numpy.linalg.eigh``) and the components (n, 2) of v (n, 2) along their eigenvectors, in
+    closed form: the rotation by theta = atan2(2 r10, r00 - r11) / 2 diagonalises R, the larger
+    eigenvalue along (cos theta, sin theta). A batched ``eigh`` costs ~1 us per matrix."""
+    a, b, c = R[:, 0, 0], R[:, 1, 0], R[:, 1, 1]
+    mid = 0.5 * (a + c)
+    rad = np.hypot(0.5 * (a - c), b)
+    th = 0.5 * np.arctan2(2.0 * b, a - c)
+    ct, st = np.cos(th), np.sin(th)
+    lam = np.stack([mid - rad, mid + rad], axis=1)
+    proj = np.stack([ct * v[:, 1] - st * v[:, 0], ct * v[:, 0] + st * v[:, 1]], axis=1)
+    return lam, proj
 
 
 def _chi2_logsf(x, dof):

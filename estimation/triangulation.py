@@ -160,6 +160,10 @@ BLOCK_FORMAT = "sensorgraph-block/2"
 
 READ_FORMATS = ("sensorgraph-block/1", "sensorgraph-block/2")
 
+START_GRID_NODES = 17
+"""Nodes per axis of the grid of localised pixels from which the starting points of an image
+with many rays are interpolated (`_Problem._starts`)."""
+
 DEFAULT_PRIOR_SIGMAS: dict[str, dict[str, float | None]] = {k: dict(c.sigma_keywords) for k, c in SENSOR_KINDS.items()}
 """Keywords (and defaults) of the a-priori sigmas per built-in sensor kind (each sensor's
 ``sigma_keywords``; see `factors.sensors`). ``rpc``: ``bias_m = None`` means the RPC's ERR_BIAS,
@@ -878,6 +882,7 @@ class _Problem:
         self._sensor_cache = {}
         self._checked = self._linearized = None
         self._stats = self._screened = None
+        self._last_px = self.meas.copy()  # each observation's last projection (`_remember`)
         # the camera priors as numpy vectors (the numpy path): mean and weight 1 / sigma^2 (0 = free)
         self.prior_mean = np.zeros(self.n_cam)
         self.prior_w = np.zeros(self.n_cam)
@@ -975,8 +980,10 @@ class _Problem:
         ``want``, their Jacobians (point (n, 2, 3), image (n, 2, d), IO (n, 2, j) or None).
         Raises _ProjectionFailure (with the observation indices) when a point cannot be projected."""
         sn = self.sensor_at(m, values)
-        pr = sn.project_jacobians(P) if want else sn.project(P)
+        guess = self._last_px[idx]  # iterative sensors (ephemeris): their solve starts there
+        pr = sn.project_jacobians(P, guess=guess) if want else sn.project(P, guess=guess)
         bad = pr.status != 0
+        self._remember(idx, pr.pixels, bad)
         if bad.any():
             raise _ProjectionFailure(f"image {self.images[m].id!r}: {int(bad.sum())} point(s) not imaged "
                                      f"(status {sorted(set(pr.status[bad].tolist()))})", idx[bad])
@@ -986,6 +993,14 @@ class _Problem:
         jg = self.group_of[m]
         J_io = pr.J_io[:, :, self.group_free[jg]] if jg is not None else None
         return res, (pr.J_point, pr.J_params, J_io)
+
+    def _remember(self, idx, pixels, bad):
+        """Keep the projected pixels of observations ``idx`` (where they projected) as the starting
+        pixels of their next projection: an iterative sensor's solve (the ephemeris model's Newton
+        on col, row to 1e-8 px) then takes 2 iterations instead of 3 from the measurements, as
+        the adjustment moves a projection by less than 0.1 px between evaluations."""
+        ok = ~bad & np.isfinite(pixels).all(axis=1)
+        self._last_px[idx[ok]] = pixels[ok]
 
     def residuals(self, values, active):
         """Residuals (K, 2) of the active observations (NaN for the others), pixels."""
@@ -1073,8 +1088,12 @@ class _Problem:
         return g
 
     # ------------------------------------------------------------- initial points
-    def initial_points(self, values, active, *, max_iter=50, tol_m=1e-5):
-        """Intersect every variable non-GCP point with the models at ``values`` (batch Gauss-Newton per point)."""
+    def initial_points(self, values, active, *, max_iter=50, tol_m=1e-3):
+        """Intersect every variable non-GCP point with the models at ``values`` (batch Gauss-Newton per point).
+
+        ``tol_m`` (metres, default 1 mm): a start for the adjustment, whose first step moves the
+        points by the image parameters' errors (metres); the screening's re-intersections
+        (`local_statistics`) converge to 1e-5 m."""
         P = self.known_enu.copy()
         o = self.obs
         P_role = self.block.points.role
@@ -1112,9 +1131,10 @@ class _Problem:
                 r, J = self.image_rows(m, values, P[o.point[idx]], idx, True)
                 Jp = J[0]
             else:
-                pr = self.sensor_at(m, values).project_jacobians(P[o.point[idx]])
+                pr = self.sensor_at(m, values).project_jacobians(P[o.point[idx]], guess=self._last_px[idx])
                 r, Jp = pr.pixels - self.meas[idx], pr.J_point
                 bad = (pr.status != 0) | ~np.isfinite(r).all(axis=1) | ~np.isfinite(Jp).all(axis=(1, 2))
+                self._remember(idx, pr.pixels, bad)
                 if bad.any():
                     c[o.point[idx[bad]]] = np.inf
                     keep = ~bad
@@ -1138,7 +1158,9 @@ class _Problem:
         """Levenberg-Marquardt on each point of ``todo`` alone (image parameters held at ``values``),
         GCP priors included; all points at once, with a damping per point (a pair of nearly parallel
         rays makes a plain Gauss-Newton step of kilometres from a poor start). One projection with
-        Jacobians per ray and iteration: the trial's evaluation is also the next linearisation."""
+        Jacobians per ray and iteration: the trial's evaluation is also the next linearisation; a
+        step below ``tol_m`` (metres, on every axis) is taken unevaluated and ends the point's
+        iterations."""
         P = P.copy()
         lam = np.full(self.n_pts, 1e-4)
         busy = todo.copy()  # points still iterating
@@ -1149,18 +1171,22 @@ class _Problem:
             A = U[sel] + (lam[sel, None] * np.maximum(D, 1e-12))[:, :, None] * np.eye(3)
             dx = np.zeros((self.n_pts, 3))
             dx[sel] = -np.linalg.solve(A, g[sel][..., None])[..., 0]
+            # a step below the tolerance is taken without evaluating it: the point has converged
+            small = busy & (np.abs(dx).max(axis=1) <= tol_m)
+            P[small] += dx[small]
+            busy &= ~small
+            if not busy.any():
+                break
             trial = P + dx
             c_new, U_new, g_new = self._point_normals(values, active, trial, busy, strict=False)
-            small = busy & (np.abs(dx).max(axis=1) <= tol_m)
-            # a step that small is below the cost's noise: taken if the trial can be evaluated
-            take = busy & ((c_new <= cost) | (small & np.isfinite(c_new)))
+            take = busy & (c_new <= cost)
             P[take] = trial[take]
             cost[take] = c_new[take]
             U[take] = U_new[take]
             g[take] = g_new[take]
             lam[take] = np.maximum(lam[take] / 10.0, 1e-12)
             lam[busy & ~take] *= 10.0
-            busy &= ~small & (lam < 1e12)
+            busy &= lam < 1e12
             if not busy.any():
                 break
         return P
@@ -1228,18 +1254,42 @@ class _Problem:
 
     def _starts(self, obs_idx):
         """The rays of observations ``obs_idx`` on the plane U = 0 of the frame (the origin's height),
-        one vectorised localisation per image (zeros where a ray fails)."""
+        one vectorised localisation per image (zeros where a ray fails): exact for up to
+        `START_GRID_NODES`^2 x 4 rays of an image, else a bicubic spline through a grid of
+        START_GRID_NODES^2 localised pixels over the rays' pixel box (a satellite model's own
+        image-to-ground solve costs ~50 us a ray; the plane mapping is smooth, and the points are
+        only a start)."""
         out = np.zeros((obs_idx.size, 3))
         img = self.obs.image[obs_idx]
         for m in np.unique(img):
             sel = np.flatnonzero(img == m)
             c, r = self.meas[obs_idx[sel]].T
-            # on the plane U = 0 itself (no curvature iterations: a start)
-            p, status = self.sensors[int(m)].localize(c, r, np.full(sel.size, self.frame.h_m), iterations=0)
-            p = np.asarray(p, float).reshape(-1, 3)
-            good = (np.asarray(status).reshape(-1) == 0) & np.all(np.isfinite(p), axis=1)
+            p = self._plane_points(int(m), c, r)
+            good = np.all(np.isfinite(p), axis=1)
             out[sel[good]] = p[good]
         return out
+
+    def _plane_points(self, m, c, r, nodes=START_GRID_NODES):
+        """(n, 3) local points of pixels (c, r) of image m on the plane U = 0, NaN where a ray fails."""
+        from scipy.interpolate import RectBivariateSpline
+
+        sn = self.sensors[m]
+
+        def exact(cc, rr):
+            # on the plane U = 0 itself (no curvature iterations: a start)
+            p, status = sn.localize(cc, rr, np.full(cc.size, self.frame.h_m), iterations=0)
+            p = np.asarray(p, float).reshape(-1, 3)
+            good = (np.asarray(status).reshape(-1) == 0) & np.all(np.isfinite(p), axis=1)
+            return np.where(good[:, None], p, np.nan)
+
+        if c.size <= 4 * nodes * nodes or np.ptp(c) < nodes or np.ptp(r) < nodes:
+            return exact(c, r)
+        gc, gr = np.linspace(c.min(), c.max(), nodes), np.linspace(r.min(), r.max(), nodes)
+        CC, RR = np.meshgrid(gc, gr, indexing="ij")
+        G = exact(CC.ravel(), RR.ravel()).reshape(nodes, nodes, 3)
+        if not np.isfinite(G).all():  # a node's ray fails (off the model's domain): every ray exactly
+            return exact(c, r)
+        return np.column_stack([RectBivariateSpline(gc, gr, G[..., k])(c, r, grid=False) for k in range(3)])
 
     # -------------------------------------------------------------- Schur statistics
     def normal_blocks(self, values, active, cam_priors, estimator=None):

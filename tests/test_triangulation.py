@@ -774,3 +774,28 @@ def test_triangulate_command_line_end_to_end(tmp_path):
     assert len(found & truth) >= 0.9 * len(truth) and len(found - truth) <= 2
     assert (out / "report.html").exists() and (out / "points.csv").exists()
     assert len(list((out / "models").iterdir())) == len(sc.block.images)
+
+
+def test_observation_tests_closed_form_2x2_matches_eigh():
+    """The chi-square statistic from the closed-form 2 x 2 eigen-decomposition equals the one from
+    numpy's eigh (pseudo-inverse on the eigenvalues above the rank threshold) on random, rank-1,
+    diagonal, isotropic and zero redundancy blocks."""
+    from estimation.blunders import observation_tests
+
+    rng = np.random.default_rng(3)
+    n = 400
+    A = rng.standard_normal((n, 2, 2))
+    R = A @ np.swapaxes(A, 1, 2) / 4.0
+    u = rng.standard_normal((50, 2))
+    R[:50] = np.einsum("ni,nj->nij", u, u)  # rank 1
+    R[50:80] = np.eye(2) * rng.uniform(0.1, 1.0, (30, 1, 1))  # isotropic
+    R[80:100] = np.array([[0.7, 0.0], [0.0, 0.0]])  # one direction untestable
+    R[100:110] = 0.0
+    v = rng.standard_normal((n, 2)) * 3.0
+    t = observation_tests(v, R)
+    lam, U = np.linalg.eigh(R)
+    keep = lam > 1e-8
+    proj = np.einsum("nij,ni->nj", U, v)
+    stat = np.sum(np.where(keep, proj**2 / np.where(keep, lam, 1.0), 0.0), axis=1)
+    np.testing.assert_array_equal(t.dof, keep.sum(axis=1))
+    np.testing.assert_allclose(t.statistic, stat, rtol=1e-9, atol=1e-12)

@@ -141,9 +141,9 @@ class Sensor(Protocol):
 
     def io_prior_sigmas(self, names) -> np.ndarray: ...
 
-    def project(self, p_enu) -> SensorProjection: ...
+    def project(self, p_enu, *, guess=None) -> SensorProjection: ...
 
-    def project_jacobians(self, p_enu) -> SensorProjection: ...
+    def project_jacobians(self, p_enu, *, guess=None) -> SensorProjection: ...
 
     def localize(self, col, row, h_m) -> tuple[np.ndarray, np.ndarray]: ...
 
@@ -233,12 +233,19 @@ class SensorBase:
         raise ValueError(f"a {self.kind} sensor has no IO parameters")
 
     # ------------------------------------------------------------ projection
-    def project(self, p_enu) -> SensorProjection:
-        """Pixels of local points (N, 3); failures by status, never raised."""
+    def project(self, p_enu, *, guess=None) -> SensorProjection:
+        """Pixels of local points (N, 3); failures by status, never raised.
+
+        ``guess`` (N, 2) pixels, optional: where the answer is expected (the measurements, in an
+        adjustment). Sensors whose projection is an iterative solve start it there (the ephemeris
+        model: `EphemerisSensor.project`); the others, closed forms, ignore it. The answer does not
+        depend on it (to the solver's tolerance).
+        """
         return self._project(as_points(p_enu), False)
 
-    def project_jacobians(self, p_enu) -> SensorProjection:
-        """Pixels and the Jacobians w.r.t. the point, ``params`` and ``io_params``."""
+    def project_jacobians(self, p_enu, *, guess=None) -> SensorProjection:
+        """Pixels and the Jacobians w.r.t. the point, ``params`` and ``io_params``; ``guess`` as
+        `project`."""
         return self._project(as_points(p_enu), True)
 
     def _project_by_status(self, n, jacobians, solve, jac, errors):

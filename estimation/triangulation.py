@@ -1088,7 +1088,7 @@ class _Problem:
         return g
 
     # ------------------------------------------------------------- initial points
-    def initial_points(self, values, active, *, max_iter=50, tol_m=1e-3):
+    def initial_points(self, values, active, *, max_iter=50, tol_m=1e-5):
         """Intersect every variable non-GCP point with the models at ``values`` (batch Gauss-Newton per point).
 
         ``tol_m`` (metres, default 1 mm): a start for the adjustment, whose first step moves the
@@ -2237,12 +2237,14 @@ def _triangulate(block, est, snooping_alpha, test, rejection, max_rounds, max_it
         if sel.size == 0:
             if robust_now:
                 stage = "plain"  # robust screening done: the final rounds are plain least squares
+                values = _screened_start(prob, values, active)
                 continue
             clean = snooping_alpha is not None
             break
         if rounds >= max_rounds:
             if robust_now:  # the result must still be a plain adjustment
                 stage = "plain"
+                values = _screened_start(prob, values, active)
                 continue
             break
         for j in sel:
@@ -2263,11 +2265,47 @@ def _triangulate(block, est, snooping_alpha, test, rejection, max_rounds, max_it
                 active[left] = False
                 dropped.extend(int(i) for i in left)
                 values.erase(k)
+        if not robust_now:  # the points that lost a ray, re-intersected: the next round's first step is the cameras'
+            hit = np.zeros(prob.n_pts, bool)
+            hit[block.observations.point[act[sel]]] = True
+            values = _reintersected(prob, values, active, hit)
     if snooping_alpha is None:
         clean = True
 
     return _result(prob, block, values, active, priors, cam_priors, res, Rb, act, tests, rejected, dropped,
                    iterations, converged, rounds, clean, test, refit)
+
+
+def _reintersected(prob, values, active, hit):
+    """``values`` with the present points of ``hit`` (N,) bool re-intersected from their active
+    rays, the image parameters held (`_Problem._refine_points`)."""
+    todo = prob.present(values) & hit
+    if not todo.any():
+        return values
+    return _with_points(prob, values, prob._refine_points(values, active, prob.point_array(values), todo), todo)
+
+
+def _with_points(prob, values, P, todo):
+    """A copy of ``values`` (`BlockState` or ``gtsam.Values``) with the points ``todo`` at P (N, 3)."""
+    if isinstance(values, BlockState):
+        pts = values.points.copy()
+        pts[todo] = P[todo]
+        return BlockState(values.layout, values.cam, pts, values.present.copy())
+    out = gtsam.Values(values)
+    for i in np.flatnonzero(todo):
+        out.update(prob.point_keys[i], np.asarray(P[i], float))
+    return out
+
+
+def _screened_start(prob, values, active):
+    """The plain stage's start after the robust screening: the robust solution's
+    image parameters, each point re-intersected by least squares from its kept rays (the last
+    `_Problem.local_statistics`). The plain stage's first step would otherwise make that move
+    itself (on the 50-image frame block, 971 sigma of its length)."""
+    sc = prob._screened
+    if sc is None or sc[0] is not values or not np.array_equal(sc[1], active):
+        return values
+    return _with_points(prob, values, sc[2], prob.present(values))
 
 
 def _result(prob, block, values, active, priors, cam_priors, res, Rb, act, tests, rejected, dropped,

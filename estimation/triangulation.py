@@ -1432,7 +1432,11 @@ class _Problem:
         columns c (`estimation.block_schur.ReducedSystem.redundancy_blocks`): Sigma_cc = S^-1,
         Sigma_pc = -U_p^-1 W_p Sigma_cc, Sigma_pp = U_p^-1 + U_p^-1 W_p Sigma_cc W_p' U_p^-1.
         """
-        nb = self.normal_blocks(values, active, cam_priors)
+        lin = self._linearized  # the last cost evaluation's linearisation, when at these values
+        if lin is not None and lin[0] is values and lin[1] is None and np.array_equal(lin[2], active):
+            nb = lin[3]
+        else:
+            nb = self.normal_blocks(values, active, cam_priors)
         red = self.reduced(nb)
         Rb = np.full((self.n_obs, 2, 2), np.nan)
         for r, R in zip(nb["rows"], red.redundancy_blocks()):
@@ -2176,13 +2180,15 @@ def _numba_threads(n):
 def _triangulate(block, est, snooping_alpha, test, rejection, max_rounds, max_iter, step_tol, robust_rel_tol,
                  robust_max_iter, margin_rows, rank_rtol, test_rank_rtol, solver, refit, backend="gtsam"):
     prob = _Problem(block, margin_rows, backend if solver == "batch" else "gtsam")
-    cam_priors, gcp_priors = prob.prior_graphs()
+    schur = solver == "batch" and backend == "schur"
+    # the numpy path keeps its priors as vectors (`_Problem.prior_error`): no factor graphs
+    cam_priors, gcp_priors = ((gtsam.NonlinearFactorGraph(), gtsam.NonlinearFactorGraph()) if schur
+                              else prob.prior_graphs())
     priors = gtsam.NonlinearFactorGraph()
     priors.push_back(cam_priors)
     priors.push_back(gcp_priors)
     K = prob.n_obs
     active = np.ones(K, bool)
-    schur = solver == "batch" and backend == "schur"
     values = _initial_values(prob, active, as_state=schur)
     prob.check_determined(values, active, cam_priors, rank_rtol, est if schur else None)
 

@@ -883,6 +883,7 @@ class _Problem:
         self._checked = self._linearized = None
         self._stats = self._screened = None
         self._last_px = self.meas.copy()  # each observation's last projection (`_remember`)
+        self._guessing = [bool(getattr(sn, "uses_guess", False)) for sn in self.sensors]
         # the camera priors as numpy vectors (the numpy path): mean and weight 1 / sigma^2 (0 = free)
         self.prior_mean = np.zeros(self.n_cam)
         self.prior_w = np.zeros(self.n_cam)
@@ -980,10 +981,11 @@ class _Problem:
         ``want``, their Jacobians (point (n, 2, 3), image (n, 2, d), IO (n, 2, j) or None).
         Raises _ProjectionFailure (with the observation indices) when a point cannot be projected."""
         sn = self.sensor_at(m, values)
-        guess = self._last_px[idx]  # iterative sensors (ephemeris): their solve starts there
+        guess = self._last_px[idx] if self._guessing[m] else None  # iterative sensors start their solve there
         pr = sn.project_jacobians(P, guess=guess) if want else sn.project(P, guess=guess)
         bad = pr.status != 0
-        self._remember(idx, pr.pixels, bad)
+        if guess is not None:
+            self._remember(idx, pr.pixels, bad)
         if bad.any():
             raise _ProjectionFailure(f"image {self.images[m].id!r}: {int(bad.sum())} point(s) not imaged "
                                      f"(status {sorted(set(pr.status[bad].tolist()))})", idx[bad])
@@ -1131,10 +1133,12 @@ class _Problem:
                 r, J = self.image_rows(m, values, P[o.point[idx]], idx, True)
                 Jp = J[0]
             else:
-                pr = self.sensor_at(m, values).project_jacobians(P[o.point[idx]], guess=self._last_px[idx])
+                guess = self._last_px[idx] if self._guessing[m] else None
+                pr = self.sensor_at(m, values).project_jacobians(P[o.point[idx]], guess=guess)
                 r, Jp = pr.pixels - self.meas[idx], pr.J_point
                 bad = (pr.status != 0) | ~np.isfinite(r).all(axis=1) | ~np.isfinite(Jp).all(axis=(1, 2))
-                self._remember(idx, pr.pixels, bad)
+                if guess is not None:
+                    self._remember(idx, pr.pixels, bad)
                 if bad.any():
                     c[o.point[idx[bad]]] = np.inf
                     keep = ~bad
@@ -1316,15 +1320,21 @@ class _Problem:
                 continue
             r, (J_pt, J_img, J_io) = self.image_rows(m, values, P[self.obs.point[idx]], idx, True)
             res[idx] = r
-            vw = r / self.sigma[idx, None]
-            sw = robust_sqrt_weights(estimator, np.linalg.norm(vw, axis=1))
-            f = (sw / self.sigma[idx])[:, None, None]
-            e = sw[:, None] * vw  # whitened, reweighted residual
+            s = self.sigma[idx]
+            vw = r / s[:, None]
+            if estimator is None:
+                f, e = (1.0 / s)[:, None, None], vw
+            else:
+                sw = robust_sqrt_weights(estimator, np.linalg.norm(vw, axis=1))
+                f = (sw / s)[:, None, None]
+                e = sw[:, None] * vw  # whitened, reweighted residual
             A_pt = f * J_pt
             A_cam = f * (J_img if J_io is None else np.concatenate([J_img, J_io], axis=-1))
             cols = self.image_cols[m]
             pts = self.obs.point[idx]
-            A_pt[~var_key[pts]] = 0.0
+            fixed = ~var_key[pts]
+            if fixed.any():
+                A_pt[fixed] = 0.0
             d = cols.size
             N_img, g_img, Y = np.empty((d, d)), np.empty(d), np.empty((idx.size, 3, d))
             accumulate_rays(A_pt, np.ascontiguousarray(A_cam), np.ascontiguousarray(e), pts, U, gp, N_img, g_img, Y)
@@ -1393,8 +1403,18 @@ class _Problem:
             except np.linalg.LinAlgError:
                 pass
         var = np.flatnonzero(nb["var"])
-        w = np.linalg.eigvalsh(nb["U"][var])
-        bad = w[:, 0] <= 1e-12 * np.maximum(w[:, -1], np.finfo(float).tiny)
+        Uv = nb["U"][var]
+        # lambda_min / lambda_max >= det / trace^3 for a positive semi-definite 3 x 3 (det <= lambda_min
+        # lambda_max^2, lambda_max <= trace): only blocks failing that bound need their eigenvalues
+        tr = np.trace(Uv, axis1=1, axis2=2)
+        det = (Uv[:, 0, 0] * (Uv[:, 1, 1] * Uv[:, 2, 2] - Uv[:, 1, 2] * Uv[:, 2, 1])
+               - Uv[:, 0, 1] * (Uv[:, 1, 0] * Uv[:, 2, 2] - Uv[:, 1, 2] * Uv[:, 2, 0])
+               + Uv[:, 0, 2] * (Uv[:, 1, 0] * Uv[:, 2, 1] - Uv[:, 1, 1] * Uv[:, 2, 0]))
+        doubt = ~(det > 1e-10 * tr**3)
+        bad = np.zeros(var.size, bool)
+        if doubt.any():
+            w = np.linalg.eigvalsh(Uv[doubt])
+            bad[doubt] = w[:, 0] <= 1e-12 * np.maximum(w[:, -1], np.finfo(float).tiny)
         if bad.any():
             ids = [self.block.points.ids[i] for i in var[bad][:10]]
             raise RankDeficiencyError(f"the observations do not determine the ground points {ids} "

@@ -118,3 +118,35 @@ def test_redundancy_blocks_equal_the_dense_formula(seed):
             A = np.concatenate([r.A_pt[j] if var[p] else np.zeros((2, 0)), r.A_cam[j]], axis=1)
             ref = np.eye(2) - A @ Cov[np.ix_(idx, idx)] @ A.T
             np.testing.assert_allclose(R[j], 0.5 * (ref + ref.T), rtol=1e-9, atol=1e-11)
+
+
+def test_point_with_parallel_rays_is_named():
+    """A tie point whose two rays come from two images with one projection centre (a copy of a
+    frame image: its 3 x 3 information has rank 2) is reported by id (RankDeficiencyError), not
+    adjusted; with its second ray in an image of the block instead, it adjusts."""
+    import dataclasses
+
+    from estimation.degeneracy import RankDeficiencyError
+    from estimation.refinement import BlockObservations
+    from estimation.triangulation import triangulate
+    from studies.rigorous_blocks import simulate_frame_block
+
+    sim = simulate_frame_block(4, 60, 8, seed=5, n_check=0, blunder_rate=0.0)
+    b = sim.block
+    o = b.observations
+    tie = int(np.flatnonzero(b.points.role == "tie")[0])
+    rays = np.flatnonzero(o.point == tie)
+    keep = np.ones(o.point.size, bool)
+    keep[rays[2:]] = False  # two rays left
+    good = BlockObservations(o.point[keep], o.image[keep], o.col[keep], o.row[keep], o.sigma_px[keep])
+    res = triangulate(dataclasses.replace(b, observations=good), robust=None, snooping_alpha=None)
+    assert np.isfinite(res.points_enu_m[tie]).all()
+    img = o.image.copy()
+    first = int(o.image[rays[0]])
+    img[rays[1]] = len(b.images)  # the second ray in a copy of the first ray's image
+    col, row = o.col.copy(), o.row.copy()
+    col[rays[1]], row[rays[1]] = col[rays[0]] + 3.0, row[rays[0]] - 2.0
+    bad = BlockObservations(o.point[keep], img[keep], col[keep], row[keep], o.sigma_px[keep])
+    images = b.images + (dataclasses.replace(b.images[first], id="copy"),)
+    with pytest.raises(RankDeficiencyError, match=str(b.points.ids[tie])):
+        triangulate(dataclasses.replace(b, images=images, observations=bad), robust=None, snooping_alpha=None)

@@ -189,6 +189,7 @@ class SensorBase:
 
     kind: ClassVar[str] = ""
     OPTIONS: ClassVar[tuple] = ()
+    uses_guess: ClassVar[bool] = False  # True: `project` is an iterative solve started at ``guess``
     height_range_m = None
     io_names: tuple = ()
     sigma_keywords: Mapping = {}

@@ -134,6 +134,7 @@ class EphemerisSensor(SensorBase):
     """
 
     kind: ClassVar[str] = "ephemeris"
+    uses_guess: ClassVar[bool] = True
     OPTIONS: ClassVar[tuple] = ("free",)
     support_suffix: ClassVar[str] = ".ephemeris.json"
     sigma_keywords: ClassVar[dict] = {k: DEFAULT_SIGMAS[n].sigma for k, n in _GROUP_REFERENCE.items()}

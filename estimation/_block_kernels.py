@@ -10,11 +10,16 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+_JIT = dict(cache=True, nogil=True, fastmath={"reassoc", "contract"})
+"""Reassociation and fused multiply-adds only (no finite-math assumptions: NaN and inf propagate):
+LLVM then vectorises the sums over a ray's columns (pair_covariances 1.8x, reduce_pairs_blocked
+1.1x on the 50-image pushbroom block, 18 columns an image); results change at rounding level."""
+
 __all__ = ["accumulate_rays", "back_substitute", "pair_covariances", "ray_gains", "ray_redundancy",
            "reduce_gradient", "reduce_pairs_blocked"]
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(**_JIT)
 def accumulate_rays(A_pt, A_cam, e, pts, U, gp, N_img, g_img, Y):  # pragma: no cover (compiled)
     """Add one image's rays to the normal equations.
 
@@ -45,7 +50,7 @@ def accumulate_rays(A_pt, A_cam, e, pts, U, gp, N_img, g_img, Y):  # pragma: no 
             N_img[b, a] = N_img[a, b]
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(**_JIT)
 def ray_gains(Uinv, pts, Y, G):  # pragma: no cover (compiled)
     """G[i] = Uinv[pts[i]] @ Y[i]: Uinv (N, 3, 3), Y (n, 3, d) -> G (n, 3, d)."""
     n = Y.shape[0]
@@ -57,7 +62,7 @@ def ray_gains(Uinv, pts, Y, G):  # pragma: no cover (compiled)
                 G[i, r, c] = Uinv[p, r, 0] * Y[i, 0, c] + Uinv[p, r, 1] * Y[i, 1, c] + Uinv[p, r, 2] * Y[i, 2, c]
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(**_JIT)
 def reduce_gradient(G, gp, ray_img, ray_pt, cols, dims, g):  # pragma: no cover (compiled)
     """g[cols of image(k)] -= G_k' gp[point(k)] for every ray k."""
     for k in range(G.shape[0]):
@@ -66,7 +71,7 @@ def reduce_gradient(G, gp, ray_img, ray_pt, cols, dims, g):  # pragma: no cover 
             g[cols[a, i]] -= G[k, 0, i] * gp[p, 0] + G[k, 1, i] * gp[p, 1] + G[k, 2, i] * gp[p, 2]
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(**_JIT)
 def back_substitute(G, dc, ray_img, ray_pt, cols, dims, out):  # pragma: no cover (compiled)
     """out[point(k)] += G_k dc[cols of image(k)] for every ray k (out (N, 3))."""
     for k in range(G.shape[0]):
@@ -78,7 +83,7 @@ def back_substitute(G, dc, ray_img, ray_pt, cols, dims, out):  # pragma: no cove
             out[p, t] += acc
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(**_JIT)
 def pair_covariances(G, ray_img, ray_pt, dims, K, L, SB, cov, cross, want_cross):  # pragma: no cover
     """Point covariances and ray cross covariances from Scc = S^-1.
 
@@ -123,7 +128,7 @@ def pair_covariances(G, ray_img, ray_pt, dims, K, L, SB, cov, cross, want_cross)
                         cross[k, t, i] -= acc
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(**_JIT)
 def reduce_pairs_blocked(Y, G, ray_img, cols, dims, K, L, S):  # pragma: no cover (compiled)
     """S -= sum over ray pairs (k, l) of one point of Y_k' G_l on (cols of image(k), cols of image(l)).
 
@@ -160,7 +165,7 @@ def reduce_pairs_blocked(Y, G, ray_img, cols, dims, K, L, S):  # pragma: no cove
                             S[cols[b, j], cols[a, i]] -= v
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(**_JIT)
 def ray_redundancy(A_pt, A_cam, rows0, ray_pt, dim, cov_pt, cross, Saa, out):  # pragma: no cover
     """R = I - A Sigma A' (2 x 2) of the rays rows0 .. rows0 + n of one image.
 

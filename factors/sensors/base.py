@@ -27,7 +27,13 @@ The contract (`Sensor`)
 ``io_prior_sigmas`` default a-priori sigmas of some ``io_names``
 ``project``         N local points -> `SensorProjection` (col, row, status)
 ``project_jacobians`` the same with J_point (N, 2, 3) px/m, J_params
-                    (N, 2, k) and J_io (N, 2, j), in one vectorised call
+                    (N, 2, k) and J_io (N, 2, j), in one vectorised call;
+                    both take ``guess`` (N, 2) pixels, optional, where the
+                    answer is expected (closed-form sensors ignore it)
+``uses_guess``      optional class attribute, True when the projection is
+                    an iterative solve started at ``guess`` (the ephemeris
+                    model): the block engine then passes each
+                    observation's last projected pixel
 ``localize``        image points at ellipsoidal heights -> local points
 ``model``           the underlying model at the current parameters (None if
                     it cannot be written as one, e.g. an RPC compensation

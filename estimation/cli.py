@@ -547,8 +547,12 @@ def _cmd_refine(args) -> int:
         report["check_points"] = {
             "n": len(check.ids), "rmse_enu_m": check.rmse_enu_m.tolist(), "ce90_m": check.ce90_m,
             "le90_m": check.le90_m, "ce90_predicted_m": check.ce90_pred_m, "le90_predicted_m": check.le90_pred_m,
-            "mean_nees": float(np.mean(check.nees)),
         }
+        t = check.tests()  # with the points' correlations where the method gives them
+        report["check_points"].update(
+            mean_nees=t.mean_nees, mean_nees_band_95=list(t.mean_nees_band_95), mean_nees_p_value=t.mean_nees_p_value,
+            nees_basis=t.basis, joint_nees=None if t.joint_nees_dof == 0 else t.joint_nees,
+            joint_nees_dof=t.joint_nees_dof, joint_nees_p_value=None if t.joint_nees_dof == 0 else t.joint_nees_p_value)
     (out / "report.json").write_text(json.dumps(report, indent=1, default=float))
     b, a = report.get("gcp_rms_px_before"), report.get("gcp_rms_px_after")
     if b is not None:

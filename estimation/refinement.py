@@ -169,6 +169,10 @@ class CheckPointStats:
         Predicted: the mean over check points of each point's CE90 / LE90.
     nees : (n,) ndarray
         e' C^-1 e; chi-square(3) when the covariance is right.
+    joint_cov_enu_m2 : (3n, 3n) ndarray or None
+        The joint covariance of the points' errors (each point's own axes, in ``ids``
+        order): the points share the estimated parameters, so their errors correlate.
+        None where the producer does not compute it. `tests` uses it.
     """
 
     ids: tuple
@@ -180,6 +184,13 @@ class CheckPointStats:
     ce90_pred_m: float
     le90_pred_m: float
     nees: np.ndarray
+    joint_cov_enu_m2: np.ndarray | None = None
+
+    def tests(self):
+        """Mean-NEES and joint-NEES tests with the points' correlations (`estimation.nees.nees_tests`)."""
+        from .nees import nees_tests
+
+        return nees_tests(self.errors_enu_m, self.cov_enu_m2, self.joint_cov_enu_m2)
 
 
 @dataclass(frozen=True)
@@ -424,6 +435,10 @@ def _evaluate_check_points(models, points, obs, lin, n_params, cov_params, max_i
     Ninv = np.linalg.inv(N)
     G = -Ninv @ JWB
     cov = Ninv + G @ cov_params @ np.swapaxes(G, -1, -2)
+    Gs = G.reshape(-1, G.shape[-1])  # (3n, k): the points' errors share the parameters' errors
+    joint = Gs @ cov_params @ Gs.T
+    for i in range(len(idx)):
+        joint[3 * i:3 * i + 3, 3 * i:3 * i + 3] += Ninv[i]
     m_lon, m_lat = metres_per_degree(points.lat_deg[idx], points.h_m[idx])
     err = np.stack([(lon - points.lon_deg[idx]) * m_lon, (lat - points.lat_deg[idx]) * m_lat, h - points.h_m[idx]], -1)
     nees = np.einsum("ni,nij,nj->n", err, np.linalg.inv(cov), err)
@@ -431,7 +446,7 @@ def _evaluate_check_points(models, points, obs, lin, n_params, cov_params, max_i
         ids=tuple(points.ids[i] for i in idx), errors_enu_m=err, cov_enu_m2=cov, rmse_enu_m=rmse(err, axis=0),
         ce90_m=ce90_empirical(err[:, 0], err[:, 1]), le90_m=le90_empirical(err[:, 2]),
         ce90_pred_m=float(np.mean(ce90_predicted(cov[:, :2, :2]))),
-        le90_pred_m=float(np.mean(le90_predicted(cov[:, 2, 2]))), nees=nees,
+        le90_pred_m=float(np.mean(le90_predicted(cov[:, 2, 2]))), nees=nees, joint_cov_enu_m2=joint,
     )
 
 

@@ -34,6 +34,7 @@ import numpy as np
 from scipy import stats
 
 from .accuracy import LE90_FACTOR, ce90_predicted
+from .nees import nees_tests
 
 __all__ = ["AccuracyReport", "accuracy_report", "error_ellipses", "write_report"]
 
@@ -69,8 +70,12 @@ def _point_table(stats_):
         mean_u_m=float(e[:, 2].mean()), max_horizontal_m=float(np.hypot(e[:, 0], e[:, 1]).max()),
         max_vertical_m=float(np.abs(e[:, 2]).max()), ce90_m=float(stats_.ce90_m), le90_m=float(stats_.le90_m),
         ce90_pred_m=float(stats_.ce90_pred_m), le90_pred_m=float(stats_.le90_pred_m),
-        mean_nees=float(np.mean(stats_.nees)),
-        nees_p_value=float(_two_sided(np.sum(stats_.nees), 3 * len(rows))),
+    )
+    t = nees_tests(e, C, getattr(stats_, "joint_cov_enu_m2", None))
+    summary.update(
+        mean_nees=t.mean_nees, mean_nees_band_95=list(t.mean_nees_band_95), nees_p_value=t.mean_nees_p_value,
+        nees_basis=t.basis, joint_nees=None if t.joint_nees_dof == 0 else t.joint_nees,
+        joint_nees_dof=t.joint_nees_dof, joint_nees_p_value=None if t.joint_nees_dof == 0 else t.joint_nees_p_value,
     )
     return dict(summary=summary, points=rows)
 
@@ -271,7 +276,11 @@ def to_markdown(rep: AccuracyReport) -> str:
                       f"RMSE east {s['rmse_e_m']:.3f} m, north {s['rmse_n_m']:.3f} m, up {s['rmse_u_m']:.3f} m; "
                       f"CE90 {s['ce90_m']:.3f} m (predicted {s['ce90_pred_m']:.3f}), "
                       f"LE90 {s['le90_m']:.3f} m (predicted {s['le90_pred_m']:.3f}); mean NEES {s['mean_nees']:.2f} "
-                      f"(3 when the covariances are right; p = {s['nees_p_value']:.3f})", ""]
+                      f"(3 when the covariances are right, 95 % band {s['mean_nees_band_95'][0]:.2f}-"
+                      f"{s['mean_nees_band_95'][1]:.2f} from the {s['nees_basis']}; p = {s['nees_p_value']:.3f})"
+                      + ("" if s.get("joint_nees") is None else
+                         f"; joint NEES {s['joint_nees']:.1f} for {s['joint_nees_dof']} dof "
+                         f"(p = {s['joint_nees_p_value']:.3f})"), ""]
     if n.get("image_residuals"):
         lines += ["## Image residuals (pixels)", "",
                   _md_table(n["image_residuals"], ["image", "sensor", "n_obs", "rms_sample_px", "rms_line_px",

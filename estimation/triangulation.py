@@ -2451,11 +2451,6 @@ def _result(prob, block, values, active, priors, cam_priors, res, Rb, act, tests
         err = (Rs @ (P_enu[chk] - known)[..., None])[..., 0]
         cc = covs[chk]
         nees = np.einsum("ni,nij,nj->n", err, np.linalg.inv(cc), err)
-        check = CheckPointStats(
-            ids=tuple(block.points.ids[i] for i in chk), errors_enu_m=err, cov_enu_m2=cc,
-            rmse_enu_m=rmse(err, axis=0), ce90_m=ce90_empirical(err[:, 0], err[:, 1]),
-            le90_m=le90_empirical(err[:, 2]), ce90_pred_m=float(np.mean(ce90_predicted(cc[:, :2, :2]))),
-            le90_pred_m=float(np.mean(le90_predicted(cc[:, 2, 2]))), nees=nees)
         keys = [prob.point_keys[i] for i in chk]
         jmc = marg.jointMarginalCovariance(gtsam.KeyVector(keys))
         n = len(keys)
@@ -2463,6 +2458,11 @@ def _result(prob, block, values, active, priors, cam_priors, res, Rb, act, tests
         for a in range(n):
             for b in range(n):
                 Cj[3 * a:3 * a + 3, 3 * b:3 * b + 3] = Rs[a] @ jmc.at(keys[a], keys[b]) @ Rs[b].T
+        check = CheckPointStats(
+            ids=tuple(block.points.ids[i] for i in chk), errors_enu_m=err, cov_enu_m2=cc,
+            rmse_enu_m=rmse(err, axis=0), ce90_m=ce90_empirical(err[:, 0], err[:, 1]),
+            le90_m=le90_empirical(err[:, 2]), ce90_pred_m=float(np.mean(ce90_predicted(cc[:, :2, :2]))),
+            le90_pred_m=float(np.mean(le90_predicted(cc[:, 2, 2]))), nees=nees, joint_cov_enu_m2=0.5 * (Cj + Cj.T))
         e = err.ravel()
         nees_j = float(e @ np.linalg.solve(Cj, e))
         nees_dof = 3 * n

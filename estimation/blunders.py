@@ -70,6 +70,8 @@ __all__ = [
     "DEFAULT_ROBUST_K",
     "TESTS",
     "REJECTION_SCHEMES",
+    "LOCATE_MARGIN",
+    "ambiguous_points",
     "ObservationTests",
     "RejectedObservation",
     "robust_estimator",
@@ -345,6 +347,57 @@ def select_rejections(log_p, groups, alpha: float, *, scheme: str = "per-point",
     return np.sort(order[first])
 
 
+LOCATE_MARGIN = 13.8
+"""How much more a rejected ray's test statistic must explain than any other ray of its point,
+2 ln(likelihood ratio) = 2 ln 1000 (`ambiguous_points`)."""
+
+
+def ambiguous_points(sel, statistic, dof, groups, test: str = "chi2", margin: float = LOCATE_MARGIN):
+    """Points whose blunder is detected but cannot be located among their rays.
+
+    A ray's chi-square statistic T_k is the decrease of v'Pv when that ray alone gets a
+    free (2-D) blunder (``w``: w_k^2): T_k is the evidence for "the blunder is in ray k".
+    The ray a snooping round rejects (``sel``) is located when its T exceeds every other
+    ray's of the same point by ``margin`` (2 ln of a likelihood ratio; default 1000); when
+    another ray explains the misfit almost as well (along-track stereo in the line direction,
+    whose rays' tests correlate at about 0.99; any point of two rays, whose tests are equal)
+    the choice between them would be noise.
+
+    Parameters
+    ----------
+    sel : (s,) array_like of int
+        Selected observations (indices into the tested ones, `select_rejections`).
+    statistic, dof : (n,) array_like
+        `ObservationTests.statistic` and ``dof`` of the tested observations.
+    groups : (n,) array_like of int
+        Ground point of each tested observation.
+    test : {"chi2", "w"}
+    margin : float
+        Dimensionless (units of v'Pv).
+
+    Returns
+    -------
+    ndarray of int
+        The points (values of ``groups``) of the ambiguous selections, sorted.
+    """
+    T = np.asarray(statistic, float)
+    T = T**2 if test == "w" else T
+    g = np.asarray(groups)
+    sel = np.asarray(sel, int)
+    idx = np.flatnonzero(np.asarray(dof) > 0)
+    if sel.size == 0 or idx.size == 0:
+        return np.zeros(0, g.dtype if g.size else int)
+    order = idx[np.lexsort((-T[idx], g[idx]))]  # by point, then statistic descending
+    gs = g[order]
+    start = np.flatnonzero(np.r_[True, gs[1:] != gs[:-1]])
+    end = np.r_[start[1:], order.size]
+    best = order[start]
+    second = np.where(start + 1 < end, T[order[np.minimum(start + 1, order.size - 1)]], -np.inf)
+    k = np.searchsorted(gs[start], g[sel])
+    rival = np.where(best[k] == sel, second[k], T[best[k]])  # the best other ray of the point
+    return np.unique(g[sel][rival >= T[sel] - float(margin)])
+
+
 @dataclass(frozen=True)
 class RejectedObservation:
     """An image observation removed as a blunder.
@@ -369,6 +422,9 @@ class RejectedObservation:
     stage : str
         "robust": tested at the robust solution (screening of gross
         errors); "plain": at the plain least-squares solution.
+    located : bool
+        False when the point's blunder could not be told from its other rays
+        (`ambiguous_points`): every ray of the point was rejected with it.
     """
 
     index: int
@@ -383,3 +439,4 @@ class RejectedObservation:
     redundancy: float
     round: int
     stage: str = "plain"
+    located: bool = True

@@ -650,9 +650,10 @@ def _cmd_triangulate(args) -> int:
     obs = block.observations
     used = r.observations.status == "used"
     image_ids = [im.id for im in r.images]
-    rejected = [dict(point=x.point_id, image=x.image_id, col_px=float(x.col_px), row_px=float(x.row_px),
-                     residual_px=[float(v) for v in x.residual_px], statistic=float(x.statistic),
-                     p_value=float(x.p_value), round=int(x.round)) for x in r.rejected]
+    rejected = [dict(index=int(x.index), point=x.point_id, image=x.image_id, col_px=float(x.col_px),
+                     row_px=float(x.row_px), residual_px=[float(v) for v in x.residual_px],
+                     statistic=float(x.statistic), p_value=float(x.p_value), round=int(x.round), stage=x.stage,
+                     located=bool(x.located)) for x in r.rejected]
     params = [{"image": im.id, **{n: {"value": float(v), "sd": float(sd)}
                                    for n, v, sd in zip(im.param_names, im.values, im.sigmas)}} for im in r.images]
     sections = [_parameter_section(r), _prior_dominated_section(r),
@@ -671,6 +672,12 @@ def _cmd_triangulate(args) -> int:
                "iterations": r.iterations, "rounds": r.rounds,
                "converged": r.converged, "residual_rms_px": r.residual_rms_px,
                "check_nees_joint": r.check_nees_joint, "check_nees_dof": r.check_nees_dof, "message": r.message,
+               "unlocatable_points": {"ids": list(r.unlocatable_points),
+                                      "note": "a blunder was detected but could not be told from the point's other "
+                                              "rays: every ray rejected (located = false), the point not estimated"},
+               "unverifiable_points": {"ids": list(r.unverifiable_points),
+                                       "note": "left with two rays after a rejection: a further blunder could not be "
+                                               "located"},
                "vertical_datum": {"input": _block_datum(args.block),
                                   "outputs": "ellipsoid (points.csv h_m and every height of this report: metres "
                                              "above the WGS84 ellipsoid)"}},
@@ -684,7 +691,10 @@ def _cmd_triangulate(args) -> int:
             w.writerow([pid, r.point_role[i], *(repr(float(x)) for x in r.points_lon_lat_h[i]),
                         *(f"{x:.4f}" for x in sig[i])])
     print(to_markdown(rep))
-    print(f"{len(r.rejected)} observation(s) rejected; report written to {Path(paths['html']).resolve()}")
+    print(f"{len(r.rejected)} observation(s) rejected"
+          + (f" ({sum(not x.located for x in r.rejected)} with {len(r.unlocatable_points)} point(s) whose blunder "
+             f"could not be located: {', '.join(r.unlocatable_points[:10])})" if r.unlocatable_points else "")
+          + f"; report written to {Path(paths['html']).resolve()}")
     return 0
 
 

@@ -291,7 +291,11 @@ def to_markdown(rep: AccuracyReport) -> str:
         lines += [f"A-posteriori variance factor {vf['sigma0_squared']:.3f} (dof {vf['dof']}"
                   + (f", chi-square test p = {p:.3f})" if p is not None else ")"), ""]
     if n.get("rejected_observations"):
-        lines += [f"Rejected observations: {len(n['rejected_observations'])}", ""]
+        rej = n["rejected_observations"]
+        whole = [r for r in rej if not r.get("located", True)]
+        lines += [f"Rejected observations: {len(rej)}"
+                  + (f", {len(whole)} of them with the {len({r['point'] for r in whole})} point(s) whose blunder "
+                     "could not be located among their rays (every ray of the point rejected)" if whole else ""), ""]
     for sec in n.get("sections") or ():
         lines += [f"## {sec['title']}", ""]
         if sec.get("note"):

@@ -118,6 +118,7 @@ from .blunders import (
     TESTS,
     ObservationTests,
     RejectedObservation,
+    ambiguous_points,
     observation_tests,
     robust_cost,
     robust_estimator,
@@ -1799,6 +1800,13 @@ class TriangulationResult:
     dropped : tuple of int
         Observations dropped with their under-determined points.
     message : str
+    unlocatable_points : tuple of str
+        Points whose blunder was detected but could not be located among their rays
+        (`estimation.blunders.ambiguous_points`): every ray rejected (``located=False``); named
+        in ``message``. Tie and check points among them are not estimated.
+    unverifiable_points : tuple of str
+        Points that a rejection left with two rays: a further blunder in either could not be
+        located (and along their epipolar line not detected).
     prior_dominated : tuple of estimation.degeneracy.PriorDominated
         Per image and IO group, the combinations of its parameters whose
         posterior variance is more than half the prior's: the observations
@@ -1839,6 +1847,8 @@ class TriangulationResult:
     dropped: tuple
     message: str
     prior_dominated: tuple = ()
+    unlocatable_points: tuple = ()
+    unverifiable_points: tuple = ()
     keys: BlockKeys = field(repr=False, compare=False, default=None)
     values: Any = field(repr=False, compare=False, default=None)
     _marginals: Any = field(repr=False, compare=False, default=None)
@@ -2240,6 +2250,7 @@ def _triangulate(block, est, snooping_alpha, test, rejection, max_rounds, max_it
 
     iterations = 0
     rejected, dropped = [], []
+    unlocatable = set()  # points whose blunder could not be located: rejected whole
     rounds, clean = 0, False
     stage = "robust" if est is not None else "plain"
     P_ids, I_ids = block.points.ids, [im.id for im in block.images]
@@ -2273,13 +2284,18 @@ def _triangulate(block, est, snooping_alpha, test, rejection, max_rounds, max_it
                 values = _screened_start(prob, values, active)
                 continue
             break
-        for j in sel:
+        # a blunder that cannot be told from another ray of its point: the whole point goes
+        grp = block.observations.point[act]
+        amb = ambiguous_points(sel, tests.statistic, tests.dof, grp, test)
+        unlocatable.update(int(p) for p in amb)
+        whole = np.isin(grp, amb)
+        for j in np.union1d(sel, np.flatnonzero(whole)):
             i = int(act[j])
             rejected.append(RejectedObservation(
                 index=i, point_id=P_ids[block.observations.point[i]], image_id=I_ids[block.observations.image[i]],
                 col_px=float(prob.meas[i, 0]), row_px=float(prob.meas[i, 1]), residual_px=res[i].copy(),
                 statistic=float(tests.statistic[j]), dof=int(tests.dof[j]), p_value=float(tests.p_value[j]),
-                redundancy=float(tests.redundancy[j]), round=rounds, stage=stage))
+                redundancy=float(tests.redundancy[j]), round=rounds, stage=stage, located=not whole[j]))
             active[i] = False
         screen_again = robust_now
         # tie and check points left with fewer than two rays are no longer determined
@@ -2299,7 +2315,7 @@ def _triangulate(block, est, snooping_alpha, test, rejection, max_rounds, max_it
         clean = True
 
     return _result(prob, block, values, active, priors, cam_priors, res, Rb, act, tests, rejected, dropped,
-                   iterations, converged, rounds, clean, test, refit)
+                   iterations, converged, rounds, clean, test, refit, unlocatable)
 
 
 def _reintersected(prob, values, active, hit):
@@ -2335,7 +2351,7 @@ def _screened_start(prob, values, active):
 
 
 def _result(prob, block, values, active, priors, cam_priors, res, Rb, act, tests, rejected, dropped,
-            iterations, converged, rounds, clean, test, refit):
+            iterations, converged, rounds, clean, test, refit, unlocatable=()):
     from .accuracy import ce90_empirical, ce90_predicted, le90_empirical, le90_predicted, rmse
     from .fitting import regenerate_rpc
 
@@ -2470,6 +2486,19 @@ def _result(prob, block, values, active, priors, cam_priors, res, Rb, act, tests
     msg = (f"{used.size} observations used, {len(rejected)} rejected, {len(dropped)} dropped in {rounds} round(s); "
            f"variance factor {vf:.3f} (dof {dof}); " + ("clean" if clean else "significant tests remain")
            + ("" if converged else "; the last adjustment did not converge"))
+    # points whose blunder was only detected (rejected whole), and points a rejection left with two
+    # rays (a further blunder in either could not be located, and along the epipolar line not seen)
+    P_ids = block.points.ids
+    unloc_ids = tuple(P_ids[p] for p in sorted(unlocatable))
+    n_rays = np.bincount(block.observations.point[active], minlength=prob.n_pts)
+    touched = np.zeros(prob.n_pts, bool)
+    touched[[block.observations.point[r.index] for r in rejected]] = True
+    unverifiable_ids = tuple(P_ids[p] for p in np.flatnonzero(touched & (n_rays == 2) & ~prob.exact))
+    if unloc_ids:
+        msg += (f"; {len(unloc_ids)} point(s) with a blunder that cannot be located among their rays, "
+                f"rejected whole: {list(unloc_ids[:10])}")
+    if unverifiable_ids:
+        msg += f"; {len(unverifiable_ids)} point(s) left with two rays after a rejection (unverifiable)"
     if weak:
         msg += (f"; {len(weak)} parameter combination(s) determined mainly by their priors, e.g. "
                 + "; ".join(f"[{w.description}] (posterior/prior variance {w.variance_ratio:.2f})" for w in weak[:3]))
@@ -2481,6 +2510,6 @@ def _result(prob, block, values, active, priors, cam_priors, res, Rb, act, tests
         chi2_p_value=_two_sided_chi2(vtpv, dof), iterations=int(iterations), converged=bool(converged),
         rounds=int(rounds), clean=bool(clean), check=check, check_nees_joint=nees_j, check_nees_dof=nees_dof,
         check_nees_p_value=nees_p, rejected=tuple(rejected), dropped=tuple(dropped), message=msg,
-        prior_dominated=tuple(weak),
+        prior_dominated=tuple(weak), unlocatable_points=unloc_ids, unverifiable_points=unverifiable_ids,
         keys=_keys(prob), values=values.to_values() if isinstance(values, BlockState) else values,
         _marginals=marg, _tangent_to_eo=T)

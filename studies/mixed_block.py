@@ -470,12 +470,20 @@ def _truth_of(sc, im):
 
 
 def evaluate(sc: MixedScene, res) -> dict:
-    """Blunders found / false alarms, check-point RMSE and NEES, parameter NEES per sensor kind."""
+    """Blunders found / false alarms, check-point RMSE and NEES, parameter NEES per sensor kind.
+
+    False alarms are good observations rejected as located blunders; the good rays rejected with a
+    point whose blunder could not be located (``located=False``, the engine does not call them
+    blunders) are counted apart, with those points."""
     rej = np.array([r.index for r in res.rejected], int)
+    located = np.array([r.index for r in res.rejected if r.located], int)
+    whole = np.array([r.index for r in res.rejected if not r.located], int)
     found = int(np.isin(np.flatnonzero(sc.blunder), rej).sum())
-    false = int((~sc.blunder[rej]).sum()) if rej.size else 0
+    false = int((~sc.blunder[located]).sum()) if located.size else 0
     out = {"blunders": int(sc.blunder.sum()), "found": found, "good": int((~sc.blunder).sum()),
-           "false_alarms": false, "converged": bool(res.converged), "clean": bool(res.clean)}
+           "false_alarms": false, "good_in_unlocatable": int((~sc.blunder[whole]).sum()) if whole.size else 0,
+           "unlocatable_points": len(res.unlocatable_points),
+           "converged": bool(res.converged), "clean": bool(res.clean)}
     chk = res.check
     e = np.asarray(chk.errors_enu_m, float)
     out["check_n"] = int(e.shape[0])
@@ -518,6 +526,7 @@ def _print_row(r):
     """Print one seed's line."""
     pn = " ".join(f"{k} {v['nees']:.1f}/{v['dof']}" for k, v in sorted(r["param_nees"].items()))
     print(f"seed {r['seed']:3d}: blunders {r['found']}/{r['blunders']}, false {r['false_alarms']}/{r['good']}, "
+          f"{r.get('unlocatable_points', 0)} point(s) rejected whole ({r.get('good_in_unlocatable', 0)} good rays), "
           f"check RMSE E/N/U {'/'.join(f'{x:.2f}' for x in r['check_rmse_enu_m'])} m, "
           f"check NEES {r['check_nees']:.1f}/{r['check_nees_dof']}, param NEES {pn}; "
           f"build {r['build_s']:.1f} s, adjust {r['adjust_s']:.1f} s" + ("" if r["converged"] else " NOT CONVERGED"))
@@ -532,9 +541,12 @@ def summary(rows) -> dict:
 
     s = {"seeds": len(rows), "found": sum(r["found"] for r in rows), "blunders": sum(r["blunders"] for r in rows),
          "false_alarms": sum(r["false_alarms"] for r in rows), "good": sum(r["good"] for r in rows),
+         "good_in_unlocatable": sum(r.get("good_in_unlocatable", 0) for r in rows),
+         "unlocatable_points": sum(r.get("unlocatable_points", 0) for r in rows),
          "converged": all(r["converged"] for r in rows)}
     s["found_rate"] = s["found"] / max(s["blunders"], 1)
     s["false_rate"] = s["false_alarms"] / max(s["good"], 1)
+    s["unlocatable_rate"] = s["good_in_unlocatable"] / max(s["good"], 1)
     x, d = sum(r["check_nees"] for r in rows), sum(r["check_nees_dof"] for r in rows)
     s["check_nees"] = {"sum": x, "dof": d, "mean_per_dof": x / d, "p_two_sided": p2(x, d)}
     e = np.array([r["check_rmse_enu_m"] for r in rows]) ** 2
@@ -553,18 +565,19 @@ def _nees_cell(x, dof, p=None) -> str:
 
 def _markdown(rows, s) -> str:
     kinds = sorted(s["param_nees"])
-    head = ["seed", "found / blunders", "false / good", "check RMSE E, N, U (m)", "check NEES / dof"] + [
+    head = ["seed", "found / blunders", "false / good", "points rejected whole (good rays)", "check RMSE E, N, U (m)",
+            "check NEES / dof"] + [
         f"{k} NEES / dof" for k in kinds]
     md = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         cells = [str(r["seed"]), f"{r['found']} / {r['blunders']}", f"{r['false_alarms']} / {r['good']}",
-                 ", ".join(f"{x:.2f}" for x in r["check_rmse_enu_m"]),
+                 f"{r.get('unlocatable_points', 0)} ({r.get('good_in_unlocatable', 0)})", ", ".join(f"{x:.2f}" for x in r["check_rmse_enu_m"]),
                  _nees_cell(r["check_nees"], r["check_nees_dof"])]
         cells += [_nees_cell(r["param_nees"][k]["nees"], r["param_nees"][k]["dof"]) for k in kinds]
         md.append("| " + " | ".join(cells) + " |")
     cells = ["all", f"{s['found']} / {s['blunders']} ({100 * s['found_rate']:.1f} %)",
              f"{s['false_alarms']} / {s['good']} ({100 * s['false_rate']:.2f} %)",
-             ", ".join(f"{x:.2f}" for x in s["check_rmse_enu_m"]),
+             f"{s['unlocatable_points']} ({s['good_in_unlocatable']}, {100 * s['unlocatable_rate']:.2f} %)", ", ".join(f"{x:.2f}" for x in s["check_rmse_enu_m"]),
              _nees_cell(s["check_nees"]["sum"], s["check_nees"]["dof"], s["check_nees"]["p_two_sided"])]
     cells += [_nees_cell(v["sum"], v["dof"], v["p_two_sided"]) for v in (s["param_nees"][k] for k in kinds)]
     md.append("| " + " | ".join(cells) + " |")

@@ -193,9 +193,12 @@ def test_many_seeds_detection_and_nees():
         rows.append(mb.evaluate(sc, res))
     s = mb.summary(rows)
     assert s["found_rate"] >= 0.98 and s["false_rate"] <= 0.005, s
+    # points whose blunder could not be located go whole: fewer than one in ten blunders' points
+    assert s["unlocatable_points"] <= 0.1 * s["blunders"], s
     lo, hi = _chi2_band(s["check_nees"]["dof"])
     assert lo < s["check_nees"]["sum"] < hi, s["check_nees"]
-    assert s["check_nees"]["dof"] == 20 * 45
+    # every check point estimated but those rejected whole (a blunder that could not be located)
+    assert s["check_nees"]["dof"] == 3 * sum(r["check_n"] for r in rows) >= 0.95 * 20 * 45
     for kind, v in s["param_nees"].items():
         lo, hi = _chi2_band(v["dof"])
         assert lo < v["sum"] < hi, (kind, v)

@@ -228,10 +228,33 @@ def _param_errors(sc, res):
 
 
 def _detection(sc, res):
+    """(blunders found, blunders, good observations rejected as located blunders, good observations).
+    The rays rejected with a point whose blunder could not be located (``located=False``) are not
+    claimed to be blunders: `_check_unlocatable` accounts for them."""
     rej = np.array([r.index for r in res.rejected], int)
+    located = np.array([r.index for r in res.rejected if r.located], int)
     found = np.isin(np.flatnonzero(sc.blunder), rej)
-    false = int((~sc.blunder[rej]).sum())
+    false = int((~sc.blunder[located]).sum())
     return int(found.sum()), int(sc.blunder.sum()), false, int((~sc.blunder).sum())
+
+
+def _check_unlocatable(sc, res, max_points):
+    """Points rejected whole are named, all their rays rejected unlocated, each with a significant
+    test among them, at most ``max_points`` of them; located rejections are significant."""
+    pts = {}
+    for r in res.rejected:
+        if r.located:
+            assert r.p_value < 0.001
+        else:
+            pts.setdefault(r.point_id, []).append(r)
+    assert set(pts) == set(res.unlocatable_points)
+    assert len(pts) <= max_points, (len(pts), max_points)
+    o = sc.block.observations
+    for pid, rays in pts.items():
+        p = sc.block.points.ids.index(pid)
+        assert sorted(r.index for r in rays) == sorted(np.flatnonzero(o.point == p).tolist())
+        assert min(r.p_value for r in rays) < 0.001
+        assert pid in res.message
 
 
 # ------------------------------------------------------------------ the block with blunders
@@ -252,8 +275,9 @@ def test_blunders_are_found_without_rejecting_good_observations(blundered):
     assert found >= 0.95 * n_bl, (found, n_bl)
     assert false <= 0.01 * n_good, (false, n_good)
     assert res.clean and res.converged
-    for r in res.rejected:  # every rejection is listed with a significant test
-        assert r.p_value < 0.001 and r.statistic > 0 and r.dof in (1, 2) and r.stage in ("robust", "plain")
+    _check_unlocatable(sc, res, max_points=int(0.1 * n_bl))
+    for r in res.rejected:  # every rejection is listed (located ones with a significant test)
+        assert r.statistic > 0 and r.dof in (1, 2) and r.stage in ("robust", "plain")
         assert res.observations.status[r.index] == "rejected"
 
 
@@ -768,10 +792,13 @@ def test_triangulate_command_line_end_to_end(tmp_path):
     assert main(["triangulate", str(tmp_path / "block.json"), "--out", str(out)]) == 0
     rep = _json.loads((out / "report.json").read_text())
     assert rep["check_points"]["summary"]["n"] == 6
-    found = {(r["point"], r["image"]) for r in rep["rejected_observations"]}
+    found = {(r["point"], r["image"]) for r in rep["rejected_observations"]}  # as blunders, or with their point
+    located = {(r["point"], r["image"]) for r in rep["rejected_observations"] if r["located"]}
+    whole = {r["point"] for r in rep["rejected_observations"] if not r["located"]}
+    assert whole == set(rep["unlocatable_points"]["ids"])
     truth = {(sc.block.points.ids[sc.block.observations.point[k]], sc.block.images[sc.block.observations.image[k]].id)
              for k in np.flatnonzero(sc.blunder)}
-    assert len(found & truth) >= 0.9 * len(truth) and len(found - truth) <= 2
+    assert len(found & truth) >= 0.9 * len(truth) and len(located - truth) <= 2
     assert (out / "report.html").exists() and (out / "points.csv").exists()
     assert len(list((out / "models").iterdir())) == len(sc.block.images)
 
@@ -799,3 +826,20 @@ def test_observation_tests_closed_form_2x2_matches_eigh():
     stat = np.sum(np.where(keep, proj**2 / np.where(keep, lam, 1.0), 0.0), axis=1)
     np.testing.assert_array_equal(t.dof, keep.sum(axis=1))
     np.testing.assert_allclose(t.statistic, stat, rtol=1e-9, atol=1e-12)
+
+
+def test_ambiguous_points_by_the_margin():
+    """`ambiguous_points`: a selected ray is located when its statistic exceeds every other ray's of
+    its point by the margin; two rays of equal statistics (a point of two rays) are ambiguous; rays
+    without a test (dof 0) do not compete; ``w`` tests compare w^2."""
+    from estimation.blunders import LOCATE_MARGIN, ambiguous_points
+
+    stat = np.array([100.0, 20.0, 5.0, 40.0, 40.0, 50.0, 50.0 - LOCATE_MARGIN - 1.0, 80.0, 79.0])
+    dof = np.array([2, 2, 2, 2, 2, 2, 2, 2, 0])
+    pts = np.array([0, 0, 0, 1, 1, 2, 2, 3, 3])
+    sel = np.array([0, 3, 5, 7])
+    np.testing.assert_array_equal(ambiguous_points(sel, stat, dof, pts), [1])
+    np.testing.assert_array_equal(ambiguous_points([6], stat, dof, pts), [2])  # not the best of its point
+    w = np.sqrt(stat)
+    np.testing.assert_array_equal(ambiguous_points(sel, w, dof, pts, test="w"), [1])
+    assert ambiguous_points([], stat, dof, pts).size == 0

@@ -582,6 +582,7 @@ STUDIES = {
     "linear-array-recovery": "studies.linear_array_recovery",
     "satellite-correlations": "studies.satellite_correlations",
     "mixed-block": "studies.mixed_block",
+    "locatable-blunders": "studies.locatable_blunders",
     "bench-distributed": "studies.bench_distributed",
 }
 

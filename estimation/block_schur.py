@@ -240,6 +240,20 @@ class ReducedSystem:
             out.append(R)
         return out
 
+    def point_effects(self) -> list[np.ndarray]:
+        """Per image (in ``rows`` order): B (n, 3, 2) = Sigma_pp A_pt' + Sigma_pc A_cam', the move of
+        each ray's point estimate per unit whitened change of that ray's measurement (frame axes,
+        metres per sigma: a measurement moved by +h px moves the point by B h / sigma_px; zero for
+        fixed points)."""
+        cov, cross = self._covariances()
+        out = []
+        for a, r in enumerate(self.rows):
+            sl = slice(self.offsets[a], self.offsets[a + 1])
+            d = int(self.dims[a])
+            out.append(cov[r.points] @ np.swapaxes(r.A_pt, -1, -2)
+                       + cross[sl, :, :d] @ np.swapaxes(r.A_cam, -1, -2))
+        return out
+
     def point_gains(self, p: int) -> np.ndarray:
         """sum_{k in p} G_k on the camera columns: U_p^-1 W_p (3, C)."""
         if self._rays_of is None:

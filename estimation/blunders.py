@@ -72,6 +72,8 @@ __all__ = [
     "REJECTION_SCHEMES",
     "LOCATE_MARGIN",
     "ambiguous_points",
+    "detectable_noncentrality",
+    "external_reliability",
     "ObservationTests",
     "RejectedObservation",
     "robust_estimator",
@@ -278,14 +280,76 @@ def _eig2_components(R, v):
     ``numpy.linalg.eigh``) and the components (n, 2) of v (n, 2) along their eigenvectors, in
     closed form: the rotation by theta = atan2(2 r10, r00 - r11) / 2 diagonalises R, the larger
     eigenvalue along (cos theta, sin theta). A batched ``eigh`` costs ~1 us per matrix."""
+    lam, U = _eig2(R)
+    return lam, np.einsum("nij,ni->nj", U, v)
+
+
+def detectable_noncentrality(alpha: float, dof: int, power: float = 0.8) -> float:
+    """The noncentrality lambda_0 at which a chi-square(dof) test at level ``alpha`` detects a
+    blunder with probability ``power`` (Baarda's delta_0^2: 17.07 for dof 1, alpha 0.001, power 0.8)."""
+    from scipy.optimize import brentq
+    from scipy.stats import chi2, ncx2
+
+    crit = chi2.isf(alpha, dof)
+    return float(brentq(lambda lam: ncx2.sf(crit, dof, lam) - power, 1e-6, 1e4, xtol=1e-10))
+
+
+def external_reliability(R, H, dof, *, alpha: float = 0.001, power: float = 0.8, rank_rtol: float = 1e-8):
+    """The largest shift of an estimate, in its own NEES, that a blunder in one 2-D observation
+    can cause while its test misses it (Baarda's external reliability).
+
+    A whitened blunder b in the observation moves its residuals by R b (R its redundancy
+    block, `redundancy_blocks`) and the estimate by B b, whose NEES is b' H b with
+    H = B' C^-1 B (C the estimate's covariance). The test has noncentrality b' R b; blunders
+    with b' R b <= lambda_0 (`detectable_noncentrality`) go undetected with probability
+    1 - ``power`` or more. The largest b' H b among them is lambda_0 times the largest
+    generalised eigenvalue of (H, R); infinite when a direction the test cannot see at all
+    (an eigenvalue of R at or below ``rank_rtol``) moves the estimate.
+
+    Parameters
+    ----------
+    R, H : (n, 2, 2) array_like
+        Redundancy blocks and NEES-shift matrices (dimensionless, whitened units).
+    dof : (n,) array_like of int
+        Degrees of freedom of each observation's test (1 or 2; 0: untestable, infinite).
+    alpha, power : float
+
+    Returns
+    -------
+    (n,) ndarray
+        NEES units: compare with a chi-square quantile of the estimate's dimension.
+    """
+    R = np.asarray(R, float)
+    H = np.asarray(H, float)
+    dof = np.asarray(dof, int)
+    lam, U = _eig2(R)
+    Hp = np.swapaxes(U, 1, 2) @ H @ U  # H in R's eigenvectors
+    keep = lam > rank_rtol
+    d = np.sqrt(np.where(keep, 1.0 / np.where(keep, lam, 1.0), 0.0))
+    M = d[:, :, None] * Hp * d[:, None, :]
+    mid = 0.5 * (M[:, 0, 0] + M[:, 1, 1])
+    mu = mid + np.hypot(0.5 * (M[:, 0, 0] - M[:, 1, 1]), M[:, 0, 1])
+    scale = np.maximum(np.abs(np.trace(H, axis1=1, axis2=2)), 1.0)
+    blind = np.any(~keep & (np.diagonal(Hp, axis1=1, axis2=2) > 1e-9 * scale[:, None]), axis=1) | (dof <= 0)
+    lam0 = np.zeros(dof.shape)
+    for k in np.unique(dof[dof > 0]):
+        lam0[dof == k] = detectable_noncentrality(alpha, int(k), power)
+    return np.where(blind, np.inf, lam0 * mu)
+
+
+def _eig2(R):
+    """Eigenvalues (n, 2), ascending, and eigenvectors (n, 2, 2) (columns) of symmetric 2 x 2
+    matrices (lower triangle), in closed form (`_eig2_components`)."""
     a, b, c = R[:, 0, 0], R[:, 1, 0], R[:, 1, 1]
     mid = 0.5 * (a + c)
     rad = np.hypot(0.5 * (a - c), b)
     th = 0.5 * np.arctan2(2.0 * b, a - c)
     ct, st = np.cos(th), np.sin(th)
     lam = np.stack([mid - rad, mid + rad], axis=1)
-    proj = np.stack([ct * v[:, 1] - st * v[:, 0], ct * v[:, 0] + st * v[:, 1]], axis=1)
-    return lam, proj
+    U = np.empty(R.shape)
+    U[:, 0, 0], U[:, 1, 0] = -st, ct  # the smaller eigenvalue's vector
+    U[:, 0, 1], U[:, 1, 1] = ct, st
+    return lam, U
 
 
 def _chi2_logsf(x, dof):

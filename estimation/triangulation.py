@@ -119,6 +119,7 @@ from .blunders import (
     ObservationTests,
     RejectedObservation,
     ambiguous_points,
+    external_reliability,
     observation_tests,
     robust_cost,
     robust_estimator,
@@ -1805,8 +1806,18 @@ class TriangulationResult:
         (`estimation.blunders.ambiguous_points`): every ray rejected (``located=False``); named
         in ``message``. Tie and check points among them are not estimated.
     unverifiable_points : tuple of str
-        Points that a rejection left with two rays: a further blunder in either could not be
-        located (and along their epipolar line not detected).
+        Tie and check points a blunder could move unseen: a direction of one of their rays that
+        no test sees moves them (``points_reliability`` infinite: two rays, whose blunders along
+        their epipolar line do not show), or a rejection left them two rays.
+    points_reliability : (N,) ndarray
+        External reliability (Baarda): the largest shift of each point, in its own NEES
+        (dimensionless), that a blunder in one of its rays can cause while that ray's test
+        misses it (`estimation.blunders.external_reliability`: detected with probability below
+        0.8 at ``snooping_alpha``, 0.001 without snooping); inf where a ray has a direction no
+        test sees; NaN for points not estimated. Its square root is the largest move in sigmas;
+        points of three rays are typically at 30-90 (5-9 sigmas): a blunder below the minimal
+        detectable one can leave a point well outside its covariance, unseen. Summarised in
+        ``message``.
     prior_dominated : tuple of estimation.degeneracy.PriorDominated
         Per image and IO group, the combinations of its parameters whose
         posterior variance is more than half the prior's: the observations
@@ -1849,6 +1860,7 @@ class TriangulationResult:
     prior_dominated: tuple = ()
     unlocatable_points: tuple = ()
     unverifiable_points: tuple = ()
+    points_reliability: np.ndarray | None = None
     keys: BlockKeys = field(repr=False, compare=False, default=None)
     values: Any = field(repr=False, compare=False, default=None)
     _marginals: Any = field(repr=False, compare=False, default=None)
@@ -2315,7 +2327,8 @@ def _triangulate(block, est, snooping_alpha, test, rejection, max_rounds, max_it
         clean = True
 
     return _result(prob, block, values, active, priors, cam_priors, res, Rb, act, tests, rejected, dropped,
-                   iterations, converged, rounds, clean, test, refit, unlocatable)
+                   iterations, converged, rounds, clean, test, refit, unlocatable,
+                   0.001 if snooping_alpha is None else snooping_alpha)
 
 
 def _reintersected(prob, values, active, hit):
@@ -2351,7 +2364,7 @@ def _screened_start(prob, values, active):
 
 
 def _result(prob, block, values, active, priors, cam_priors, res, Rb, act, tests, rejected, dropped,
-            iterations, converged, rounds, clean, test, refit, unlocatable=()):
+            iterations, converged, rounds, clean, test, refit, unlocatable=(), reliability_alpha=0.001):
     from .accuracy import ce90_empirical, ce90_predicted, le90_empirical, le90_predicted, rmse
     from .fitting import regenerate_rpc
 
@@ -2486,6 +2499,25 @@ def _result(prob, block, values, active, priors, cam_priors, res, Rb, act, tests
     msg = (f"{used.size} observations used, {len(rejected)} rejected, {len(dropped)} dropped in {rounds} round(s); "
            f"variance factor {vf:.3f} (dof {dof}); " + ("clean" if clean else "significant tests remain")
            + ("" if converged else "; the last adjustment did not converge"))
+    # external reliability: the largest NEES shift of each point an undetected blunder in one of
+    # its rays could cause (from the last statistics' factorisation, at these values)
+    reliability = np.full(prob.n_pts, np.nan)
+    st = prob._stats
+    if st is not None and st[0] is values and np.array_equal(st[1], active):
+        nb_s, red_s = st[2], st[3]
+        dof_obs = np.zeros(K, int)
+        dof_obs[act] = tests.dof
+        Cp = red_s.point_covariances()
+        var_pts = nb_s["var"]
+        for r, B in zip(nb_s["rows"], red_s.point_effects()):
+            sel_r = var_pts[r.points]
+            if not sel_r.any():
+                continue
+            pts_r, obs_r, B = r.points[sel_r], r.obs[sel_r], B[sel_r]
+            H = np.swapaxes(B, 1, 2) @ np.linalg.solve(Cp[pts_r], B)
+            rel = external_reliability(Rb[obs_r], 0.5 * (H + np.swapaxes(H, 1, 2)), dof_obs[obs_r],
+                                       alpha=reliability_alpha)
+            np.fmax.at(reliability, pts_r, rel)
     # points whose blunder was only detected (rejected whole), and points a rejection left with two
     # rays (a further blunder in either could not be located, and along the epipolar line not seen)
     P_ids = block.points.ids
@@ -2493,12 +2525,21 @@ def _result(prob, block, values, active, priors, cam_priors, res, Rb, act, tests
     n_rays = np.bincount(block.observations.point[active], minlength=prob.n_pts)
     touched = np.zeros(prob.n_pts, bool)
     touched[[block.observations.point[r.index] for r in rejected]] = True
-    unverifiable_ids = tuple(P_ids[p] for p in np.flatnonzero(touched & (n_rays == 2) & ~prob.exact))
+    # unverifiable: a blunder in a direction no test sees would move the point (two rays: along
+    # their epipolar line), or a rejection left it two rays
+    blind = np.isinf(reliability) | (touched & (n_rays == 2))
+    unverifiable_ids = tuple(P_ids[p] for p in np.flatnonzero(blind & ~prob.exact & (block.points.role != "gcp")))
+    finite_rel = reliability[np.isfinite(reliability)]
     if unloc_ids:
         msg += (f"; {len(unloc_ids)} point(s) with a blunder that cannot be located among their rays, "
                 f"rejected whole: {list(unloc_ids[:10])}")
     if unverifiable_ids:
-        msg += f"; {len(unverifiable_ids)} point(s) left with two rays after a rejection (unverifiable)"
+        msg += (f"; {len(unverifiable_ids)} point(s) unverifiable (a blunder in one of their rays could move them "
+                f"unseen: two rays, or left with two by a rejection), e.g. {list(unverifiable_ids[:5])}")
+    if finite_rel.size:
+        msg += (f"; external reliability: an undetected blunder (power 0.8) could move a point by up to "
+                f"{np.sqrt(np.median(finite_rel)):.1f} of its sigmas (median over points; "
+                f"largest {np.sqrt(finite_rel.max()):.1f})")
     if weak:
         msg += (f"; {len(weak)} parameter combination(s) determined mainly by their priors, e.g. "
                 + "; ".join(f"[{w.description}] (posterior/prior variance {w.variance_ratio:.2f})" for w in weak[:3]))
@@ -2511,5 +2552,6 @@ def _result(prob, block, values, active, priors, cam_priors, res, Rb, act, tests
         rounds=int(rounds), clean=bool(clean), check=check, check_nees_joint=nees_j, check_nees_dof=nees_dof,
         check_nees_p_value=nees_p, rejected=tuple(rejected), dropped=tuple(dropped), message=msg,
         prior_dominated=tuple(weak), unlocatable_points=unloc_ids, unverifiable_points=unverifiable_ids,
+        points_reliability=reliability,
         keys=_keys(prob), values=values.to_values() if isinstance(values, BlockState) else values,
         _marginals=marg, _tangent_to_eo=T)

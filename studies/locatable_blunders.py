@@ -120,7 +120,9 @@ def evaluate(res, block, true_llh, blunder) -> dict:
         "blunders": int(blunder.sum()), "found": int((rej & blunder).sum()),
         "good": int((~blunder).sum()), "false_alarms": int((rej & ~blunder & ~whole).sum()),
         "good_in_unlocatable": int((whole & ~blunder).sum()), "unlocatable_points": len(res.unlocatable_points),
-        "unverifiable_points": len(res.unverifiable_points),
+        "unverifiable_points": len(res.unverifiable_points), "estimated_points": int(ok.sum()),
+        "silent_nees": [float(x) for x in nees[beyond & ~flagged]],
+        "silent_reliability": [float(x) for x in res.points_reliability[beyond & ~flagged]],
         "left": int((~rej & blunder).sum()),
         "beyond_flagged": int((beyond & flagged).sum()), "beyond_silent": int((beyond & ~flagged).sum()),
         "silent_ids": [block.points.ids[i] for i in np.flatnonzero(beyond & ~flagged)],
@@ -144,9 +146,12 @@ def run(seeds=range(20), *, direction: str = "line", blunder_rate: float = 0.07,
     log(f"{direction} blunders, {len(list(seeds))} seeds: found {tot['found']}/{tot['blunders']} "
         f"({tot['found_pct']:.1f} %), false alarms {tot['false_alarms']}/{tot['good']} ({tot['false_alarm_pct']:.2f} %), "
         f"left {tot['left']}; {tot['unlocatable_points']} points rejected whole (blunder not locatable; "
-        f"{tot['good_in_unlocatable']} good rays with them), {tot['unverifiable_points']} unverifiable; "
+        f"{tot['good_in_unlocatable']} good rays with them), {tot['unverifiable_points']} of "
+        f"{tot['estimated_points']} estimated points unverifiable; "
         f"points beyond their covariance at p = 1e-6: {tot['beyond_flagged']} flagged, "
-        f"{tot['beyond_silent']} silent (largest silent error {tot['silent_max_err_m']:.1f} m)")
+        f"{tot['beyond_silent']} silent (largest silent error {tot['silent_max_err_m']:.1f} m; their NEES "
+        f"{[round(x, 1) for x in tot['silent_nees']]}, external reliability "
+        f"{[round(x, 1) for x in tot['silent_reliability']]})")
     return tot
 
 

@@ -90,8 +90,10 @@ def test_toy_block_finds_a_blunder_and_writes_back(tmp_path):
     block, _, bad = _block(2, blunder_px=30.0)
     res = triangulate(block)
     rej = [r.index for r in res.rejected]
-    # the blunder, and at most one false alarm (alpha = 0.001 over 234 observations expects 0.23)
-    assert bad in rej and len(rej) <= 2, rej
+    located = [r.index for r in res.rejected if r.located]
+    # the blunder, and at most one false alarm (alpha = 0.001 over 234 observations expects 0.23):
+    # a good ray, or a point rejected whole because the tests could not tell which ray was wrong
+    assert bad in located and len(located) + len(res.unlocatable_points) <= 2, rej
     paths = res.write_models(tmp_path)
     back, _ = AffineSensor.read_support(paths["toy0"])
     np.testing.assert_array_equal(back.ravel(), res.images[0].values)

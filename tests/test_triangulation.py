@@ -843,3 +843,64 @@ def test_ambiguous_points_by_the_margin():
     w = np.sqrt(stat)
     np.testing.assert_array_equal(ambiguous_points(sel, w, dof, pts, test="w"), [1])
     assert ambiguous_points([], stat, dof, pts).size == 0
+
+
+def test_external_reliability_against_brute_force():
+    """`external_reliability` = the largest b' H b over blunders b with b' R b = lambda_0, found by
+    sweeping the direction of b (1e5 angles); infinite when R has a direction of eigenvalue 0 that
+    H sees; lambda_0 is Baarda's 17.07 for one degree of freedom (alpha 0.001, power 0.8)."""
+    from estimation.blunders import detectable_noncentrality, external_reliability
+
+    rng = np.random.default_rng(7)
+    n = 20
+    A, Bm = rng.standard_normal((n, 2, 2)), rng.standard_normal((n, 2, 2))
+    R = A @ np.swapaxes(A, 1, 2) / 4 + 0.05 * np.eye(2)
+    H = Bm @ np.swapaxes(Bm, 1, 2)
+    got = external_reliability(R, H, np.full(n, 2), alpha=0.001)
+    lam0 = detectable_noncentrality(0.001, 2)
+    t = np.linspace(0, np.pi, 100_000)
+    u = np.stack([np.cos(t), np.sin(t)])  # (2, m)
+    for k in range(n):
+        ratio = np.einsum("im,ij,jm->m", u, H[k], u) / np.einsum("im,ij,jm->m", u, R[k], u)
+        np.testing.assert_allclose(got[k], lam0 * ratio.max(), rtol=1e-6)
+    np.testing.assert_allclose(detectable_noncentrality(0.001, 1), 4.13**2, rtol=2e-3)
+    Rs = np.array([[[1.0, 0.0], [0.0, 0.0]]])  # the second direction untested
+    assert np.isinf(external_reliability(Rs, np.array([[[0.0, 0.0], [0.0, 1.0]]]), [1]))[0]
+    assert np.isfinite(external_reliability(Rs, np.array([[[1.0, 0.0], [0.0, 0.0]]]), [1]))[0]
+
+
+def test_point_effects_match_a_readjustment():
+    """`ReducedSystem.point_effects`: the move of a point per unit whitened change of one of its
+    observations, against adjusting the block again with that observation moved by 0.05 px in col
+    and, separately, in row (finite differences of the whole adjustment)."""
+    import dataclasses
+
+    from estimation.refinement import BlockObservations
+    from studies.rigorous_blocks import simulate_frame_block
+
+    sim = simulate_frame_block(4, 80, 8, seed=2, n_check=0, blunder_rate=0.0)
+    b = sim.block
+    kw = dict(robust=None, snooping_alpha=None)
+    base = triangulate(b, **kw)
+    o = b.observations
+    k = int(np.flatnonzero(b.points.role[o.point] == "tie")[3])
+    p, m = int(o.point[k]), int(o.image[k])
+    from estimation.triangulation import _Problem, _initial_values  # the engine's own factorisation
+
+    prob = _Problem(b, 50.0, "schur")
+    act = np.ones(prob.n_obs, bool)
+    st = _initial_values(prob, act, as_state=True)
+    st.points[:] = base.points_enu_m
+    st.cam[:] = np.concatenate([im.values for im in base.images])
+    nb = prob.normal_blocks(st, act, None)
+    red = prob.reduced(nb)
+    a = next(j for j, r in enumerate(nb["rows"]) if r.obs.size and int(prob.obs.image[r.obs[0]]) == m)
+    B = red.point_effects()[a][int(np.flatnonzero(nb["rows"][a].obs == k)[0])]  # (3, 2), m per sigma
+    h, s = 0.05, float(o.sigma_px[k])
+    for c in range(2):
+        col, row = o.col.copy(), o.row.copy()
+        (col if c == 0 else row)[k] += h
+        moved = triangulate(dataclasses.replace(b, observations=BlockObservations(o.point, o.image, col, row,
+                                                                                  o.sigma_px)), **kw)
+        fd = (moved.points_enu_m[p] - base.points_enu_m[p]) / (h / s)
+        np.testing.assert_allclose(B[:, c], fd, rtol=2e-3, atol=1e-6)

@@ -684,13 +684,21 @@ def _cmd_triangulate(args) -> int:
                                              "above the WGS84 ellipsoid)"}},
     )
     paths = write_report(rep, out)
+    unloc, unver = set(r.unlocatable_points), set(r.unverifiable_points)
     with open(out / "points.csv", "w", newline="") as f:
         w = csv.writer(f, lineterminator="\n")
-        w.writerow(["id", "role", "lon_deg", "lat_deg", "h_m", "sigma_e_m", "sigma_n_m", "sigma_u_m"])
-        sig = np.sqrt(np.diagonal(r.points_cov_enu_m2, axis1=-2, axis2=-1))
+        w.writerow(["id", "role", "lon_deg", "lat_deg", "h_m", "sigma_e_m", "sigma_n_m", "sigma_u_m", "cov_ee_m2",
+                    "cov_en_m2", "cov_eu_m2", "cov_nn_m2", "cov_nu_m2", "cov_uu_m2", "reliability_nees", "flag"])
+        C = r.points_cov_enu_m2
+        sig = np.sqrt(np.diagonal(C, axis1=-2, axis2=-1))
+        rel = r.points_reliability if r.points_reliability is not None else np.full(len(r.point_ids), np.nan)
         for i, pid in enumerate(r.point_ids):
+            flag = ("unlocatable blunder: rejected" if pid in unloc else "unverifiable" if pid in unver
+                    else "not estimated" if not np.isfinite(r.points_lon_lat_h[i]).all() else "")
             w.writerow([pid, r.point_role[i], *(repr(float(x)) for x in r.points_lon_lat_h[i]),
-                        *(f"{x:.4f}" for x in sig[i])])
+                        *(f"{x:.4f}" for x in sig[i]),
+                        *(repr(float(C[i, a, b])) for a, b in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))),
+                        f"{rel[i]:.1f}", flag])
     print(to_markdown(rep))
     print(f"{len(r.rejected)} observation(s) rejected"
           + (f" ({sum(not x.located for x in r.rejected)} with {len(r.unlocatable_points)} point(s) whose blunder "

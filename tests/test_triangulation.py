@@ -801,6 +801,17 @@ def test_triangulate_command_line_end_to_end(tmp_path):
     assert len(found & truth) >= 0.9 * len(truth) and len(located - truth) <= 2
     assert (out / "report.html").exists() and (out / "points.csv").exists()
     assert len(list((out / "models").iterdir())) == len(sc.block.images)
+    # points.csv: each point's full ENU covariance as the library computes it, and its flags
+    import csv as _csv
+
+    lib = triangulate(sc.block)
+    rows = list(_csv.DictReader(open(out / "points.csv")))
+    assert [r["id"] for r in rows] == list(lib.point_ids)
+    for r, C, pid in zip(rows, lib.points_cov_enu_m2, lib.point_ids):
+        got = [float(r[k]) for k in ("cov_ee_m2", "cov_en_m2", "cov_eu_m2", "cov_nn_m2", "cov_nu_m2", "cov_uu_m2")]
+        np.testing.assert_array_equal(got, C[[0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]])
+        assert (r["flag"] == "unlocatable blunder: rejected") == (pid in whole)
+        assert (r["flag"] == "unverifiable") == (pid in lib.unverifiable_points and pid not in whole)
 
 
 def test_observation_tests_closed_form_2x2_matches_eigh():

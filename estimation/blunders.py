@@ -61,6 +61,7 @@ OrbView-3", ASPRS annual conference.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -287,6 +288,11 @@ def _eig2_components(R, v):
 def detectable_noncentrality(alpha: float, dof: int, power: float = 0.8) -> float:
     """The noncentrality lambda_0 at which a chi-square(dof) test at level ``alpha`` detects a
     blunder with probability ``power`` (Baarda's delta_0^2: 17.07 for dof 1, alpha 0.001, power 0.8)."""
+    return _detectable_noncentrality(float(alpha), int(dof), float(power))
+
+
+@functools.lru_cache(maxsize=64)
+def _detectable_noncentrality(alpha, dof, power):  # a root search of ~1 ms: once per setting
     from scipy.optimize import brentq
     from scipy.stats import chi2, ncx2
 

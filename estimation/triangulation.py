@@ -101,8 +101,10 @@ ch. 4 (estimation, testing) and 15 (bundle adjustment).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -161,6 +163,9 @@ BLOCK_FORMAT = "sensorgraph-block/2"
 """Value of the ``format`` field of the block files written (``/1`` files are read too)."""
 
 READ_FORMATS = ("sensorgraph-block/1", "sensorgraph-block/2")
+
+TIMING_PHASES = ("setup", "initial_points", "rank_check", "adjustment", "tests", "results")
+"""The phases of `triangulate` timed in `TriangulationResult.timings_s`."""
 
 START_GRID_NODES = 17
 """Nodes per axis of the grid of localised pixels from which the starting points of an image
@@ -1801,6 +1806,10 @@ class TriangulationResult:
     dropped : tuple of int
         Observations dropped with their under-determined points.
     message : str
+    timings_s : dict
+        Wall time of each phase of `triangulate`, seconds (`TIMING_PHASES`: setup, initial_points,
+        rank_check, adjustment (every Gauss-Newton iteration), tests (screening and redundancy),
+        results (covariances, reliability, statistics)).
     unlocatable_points : tuple of str
         Points whose blunder was detected but could not be located among their rays
         (`estimation.blunders.ambiguous_points`): every ray rejected (``located=False``); named
@@ -1861,6 +1870,7 @@ class TriangulationResult:
     unlocatable_points: tuple = ()
     unverifiable_points: tuple = ()
     points_reliability: np.ndarray | None = None
+    timings_s: dict = field(default_factory=dict, compare=False)
     keys: BlockKeys = field(repr=False, compare=False, default=None)
     values: Any = field(repr=False, compare=False, default=None)
     _marginals: Any = field(repr=False, compare=False, default=None)
@@ -2221,18 +2231,23 @@ def _numba_threads(n):
 
 def _triangulate(block, est, snooping_alpha, test, rejection, max_rounds, max_iter, step_tol, robust_rel_tol,
                  robust_max_iter, margin_rows, rank_rtol, test_rank_rtol, solver, refit, backend="gtsam"):
-    prob = _Problem(block, margin_rows, backend if solver == "batch" else "gtsam")
-    schur = solver == "batch" and backend == "schur"
-    # the numpy path keeps its priors as vectors (`_Problem.prior_error`): no factor graphs
-    cam_priors, gcp_priors = ((gtsam.NonlinearFactorGraph(), gtsam.NonlinearFactorGraph()) if schur
-                              else prob.prior_graphs())
-    priors = gtsam.NonlinearFactorGraph()
-    priors.push_back(cam_priors)
-    priors.push_back(gcp_priors)
-    K = prob.n_obs
-    active = np.ones(K, bool)
-    values = _initial_values(prob, active, as_state=schur)
-    prob.check_determined(values, active, cam_priors, rank_rtol, est if schur else None)
+    timings = dict.fromkeys(TIMING_PHASES, 0.0)
+    clock = _PhaseClock(timings)
+    with clock("setup"):
+        prob = _Problem(block, margin_rows, backend if solver == "batch" else "gtsam")
+        schur = solver == "batch" and backend == "schur"
+        # the numpy path keeps its priors as vectors (`_Problem.prior_error`): no factor graphs
+        cam_priors, gcp_priors = ((gtsam.NonlinearFactorGraph(), gtsam.NonlinearFactorGraph()) if schur
+                                  else prob.prior_graphs())
+        priors = gtsam.NonlinearFactorGraph()
+        priors.push_back(cam_priors)
+        priors.push_back(gcp_priors)
+        K = prob.n_obs
+        active = np.ones(K, bool)
+    with clock("initial_points"):
+        values = _initial_values(prob, active, as_state=schur)
+    with clock("rank_check"):
+        prob.check_determined(values, active, cam_priors, rank_rtol, est if schur else None)
 
     def adjust(values, active, estimator, tol, n_iter):
         if solver == "batch" and backend == "schur":
@@ -2270,16 +2285,18 @@ def _triangulate(block, est, snooping_alpha, test, rejection, max_rounds, max_it
     while True:
         robust_now = stage == "robust"
         if not screen_again:
-            values, it, converged = adjust(values, active, est if robust_now else None,
-                                           robust_rel_tol if robust_now else step_tol,
-                                           robust_max_iter if robust_now else max_iter)
+            with clock("adjustment"):
+                values, it, converged = adjust(values, active, est if robust_now else None,
+                                               robust_rel_tol if robust_now else step_tol,
+                                               robust_max_iter if robust_now else max_iter)
             iterations += it
         screen_again = False
         rounds += 1
-        if robust_now:
-            res, Rb, act, tests = prob.local_statistics(values, active, test, test_rank_rtol)
-        else:
-            res, Rb, act, tests = prob.statistics(values, active, cam_priors, test, test_rank_rtol)
+        with clock("tests"):
+            if robust_now:
+                res, Rb, act, tests = prob.local_statistics(values, active, test, test_rank_rtol)
+            else:
+                res, Rb, act, tests = prob.statistics(values, active, cam_priors, test, test_rank_rtol)
         sel = np.zeros(0, int)
         if snooping_alpha is not None:
             sel = select_rejections(tests.log_p, block.observations.point[act], snooping_alpha, scheme=rejection)
@@ -2326,9 +2343,26 @@ def _triangulate(block, est, snooping_alpha, test, rejection, max_rounds, max_it
     if snooping_alpha is None:
         clean = True
 
-    return _result(prob, block, values, active, priors, cam_priors, res, Rb, act, tests, rejected, dropped,
-                   iterations, converged, rounds, clean, test, refit, unlocatable,
-                   0.001 if snooping_alpha is None else snooping_alpha)
+    with clock("results"):
+        out = _result(prob, block, values, active, priors, cam_priors, res, Rb, act, tests, rejected, dropped,
+                      iterations, converged, rounds, clean, test, refit, unlocatable,
+                      0.001 if snooping_alpha is None else snooping_alpha)
+    return dataclasses.replace(out, timings_s=dict(timings))
+
+
+class _PhaseClock:
+    """``with clock(phase):`` adds the block's wall time (s) to ``timings[phase]``."""
+
+    def __init__(self, timings):
+        self.timings = timings
+
+    @contextlib.contextmanager
+    def __call__(self, phase):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timings[phase] += time.perf_counter() - t0
 
 
 def _reintersected(prob, values, active, hit):

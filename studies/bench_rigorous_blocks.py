@@ -35,7 +35,10 @@ kind (numba kernels compiled, caches filled):
    through /proc/self/clear_refs before the call where the kernel allows:
    `studies.bench_triangulation`'s helpers).
 2. The same with ``robust=None, snooping_alpha=None`` (one plain
-   adjustment). Accuracy from this run: the joint NEES of all image
+   adjustment), and its "adjustment alone" (`ADJUSTMENT_PHASES` of
+   ``TriangulationResult.timings_s``: setup, first estimates, rank check and
+   the Gauss-Newton iterations; not the tests, covariances and statistics),
+   the counterpart of GTSAM's LM time. Accuracy from this run: the joint NEES of all image
    parameters (``cov_params``) against the true parameters, chi2(M k); the
    joint NEES of the check points; the joint NEES of `NEES_POINTS` tie points
    (their joint covariance from ``joint_covariance``); the mean per-point
@@ -105,6 +108,11 @@ QUICK_SIZES = {"frame": (10, 2_000, 30), "pushbroom": (5, 2_000, 30), "ephemeris
 
 CAMERA_ATOL_PX = 1e-6
 """GTSAM's PinholeCameraCal3_S2 and the package's true FrameSensor must project to the same pixel to this, px."""
+
+ADJUSTMENT_PHASES = ("setup", "initial_points", "rank_check", "adjustment")
+"""The phases of `triangulate` (`TriangulationResult.timings_s`) that make "the adjustment alone", the
+counterpart of GTSAM's graph, first estimates and LM: everything before the tests, covariances and
+statistics (which the GTSAM LM time does not include)."""
 
 LM_RELATIVE_TOL = 1e-10
 """Relative (and absolute) error decrease at which GTSAM's Levenberg-Marquardt stops (its default 1e-5 stops
@@ -408,6 +416,8 @@ def _timed_triangulate(block, **kw):
     return res, {"s": sec, "load_before": load, "load_after": _load(), "rss_peak_mb": _rss_peak_mb(),
                  "rss_before_mb": before, "rss_peak_is_process_max": not reset, "iterations": int(res.iterations),
                  "rounds": int(res.rounds), "rejected": len(res.rejected),
+                 "phases_s": {k: float(v) for k, v in res.timings_s.items()},
+                 "adjustment_alone_s": float(sum(res.timings_s[k] for k in ADJUSTMENT_PHASES)),
                  "converged": bool(res.converged), "variance_factor": float(res.variance_factor)}
 
 
@@ -541,7 +551,8 @@ def _f(x, fmt="{:.1f}"):
 def _ratios(d, p, nat):
     if not nat:
         return "-"
-    return f"{d['s'] / nat['lm_marginals_s']:.2f}, {p['s'] / nat['lm_marginals_s']:.2f}"
+    return (f"{d['s'] / nat['lm_marginals_s']:.2f}, {p['s'] / nat['lm_marginals_s']:.2f}; "
+            f"{p['adjustment_alone_s'] / nat['lm_s']:.2f}")
 
 
 def format_table(out) -> str:
@@ -549,8 +560,9 @@ def format_table(out) -> str:
     lines = [(f"Rigorous-model blocks, seed {out['seed']}; BLAS 1 thread, numba 1 thread, {out['cpu_count']} cores; "
              "load averages (1, 5, 15 min) before / after each block in the last column."), "",
              ("| block | images x params | tie pts + GCP + check | obs | schur default s (it / rounds / rejected) | "
-             "schur plain s (it) | peak RSS MB default / plain | GTSAM native LM s | GTSAM LM + marginals s | "
-             "schur default, plain / GTSAM LM+marg | engine gtsam backend s | load |"),
+             "schur plain s (it; adjustment alone) | peak RSS MB default / plain | GTSAM native LM s | "
+             "GTSAM LM + marginals s | schur default, plain / GTSAM LM+marg; plain adjustment alone / LM | "
+             "engine gtsam backend s | load |"),
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     notes = []
     for r in out["blocks"]:
@@ -567,7 +579,8 @@ def format_table(out) -> str:
         lines.append(
             f"| {r['kind']} | {r['n_images']} x {r['params_per_image']} | {r['n_points']:,} + {r['n_gcp']} + "
             f"{r['n_check']} | {r['n_obs']:,} | {d['s']:.1f} ({d['iterations']} / {d['rounds']} / {d['rejected']}) | "
-            f"{p['s']:.1f} ({p['iterations']}) | {d['rss_peak_mb']:.0f} / {p['rss_peak_mb']:.0f} | "
+            f"{p['s']:.1f} ({p['iterations']}; {p['adjustment_alone_s']:.1f}) | {d['rss_peak_mb']:.0f} / "
+            f"{p['rss_peak_mb']:.0f} | "
             f"{_f(nat and nat['lm_s'])} | {_f(nat and nat['lm_marginals_s'])} | "
             f"{_ratios(d, p, nat)} | {eg_cell} | "
             f"{r['load_before'][0]:.1f} / {r['load_after'][0]:.1f} |")

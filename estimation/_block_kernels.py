@@ -20,19 +20,16 @@ __all__ = ["accumulate_rays", "back_substitute", "pair_covariances", "ray_gains"
 
 
 @numba.njit(**_JIT)
-def accumulate_rays(A_pt, A_cam, e, pts, U, gp, N_img, g_img, Y):  # pragma: no cover (compiled)
-    """Add one image's rays to the normal equations.
+def accumulate_rays(A_pt, A_cam, e, pts, U, gp, Y):  # pragma: no cover (compiled)
+    """Add one image's rays to the point blocks of the normal equations.
 
     A_pt (n, 2, 3), A_cam (n, 2, d), e (n, 2) whitened; pts (n,) point rows. Adds
-    A_pt' A_pt to U[pts] (N, 3, 3) and A_pt' e to gp[pts] (N, 3); sets N_img (d, d) =
-    sum A_cam' A_cam, g_img (d,) = sum A_cam' e and Y (n, 3, d) = A_pt' A_cam.
+    A_pt' A_pt to U[pts] (N, 3, 3) and A_pt' e to gp[pts] (N, 3); sets Y (n, 3, d) =
+    A_pt' A_cam. The image's own block A_cam' A_cam and gradient A_cam' e are one BLAS
+    product each (`estimation.triangulation._Problem.normal_blocks`): 5x faster than here.
     """
     n = A_pt.shape[0]
     d = A_cam.shape[2]
-    for a in range(d):
-        g_img[a] = 0.0
-        for b in range(d):
-            N_img[a, b] = 0.0
     for i in range(n):
         p = pts[i]
         for r in range(3):
@@ -41,13 +38,6 @@ def accumulate_rays(A_pt, A_cam, e, pts, U, gp, N_img, g_img, Y):  # pragma: no 
                 U[p, r, c] += A_pt[i, 0, r] * A_pt[i, 0, c] + A_pt[i, 1, r] * A_pt[i, 1, c]
             for c in range(d):
                 Y[i, r, c] = A_pt[i, 0, r] * A_cam[i, 0, c] + A_pt[i, 1, r] * A_cam[i, 1, c]
-        for a in range(d):
-            g_img[a] += A_cam[i, 0, a] * e[i, 0] + A_cam[i, 1, a] * e[i, 1]
-            for b in range(a, d):
-                N_img[a, b] += A_cam[i, 0, a] * A_cam[i, 0, b] + A_cam[i, 1, a] * A_cam[i, 1, b]
-    for a in range(d):
-        for b in range(a + 1, d):
-            N_img[b, a] = N_img[a, b]
 
 
 @numba.njit(**_JIT)

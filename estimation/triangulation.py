@@ -1154,8 +1154,7 @@ class _Problem:
             A = np.ascontiguousarray(Jp / s[:, None, None])
             b = np.ascontiguousarray(r / s[:, None])
             n = idx.size
-            accumulate_rays(A, np.zeros((n, 2, 0)), b, o.point[idx], U, g, np.zeros((0, 0)), np.zeros(0),
-                            np.zeros((n, 3, 0)))
+            accumulate_rays(A, np.zeros((n, 2, 0)), b, o.point[idx], U, g, np.zeros((n, 3, 0)))
             c += np.bincount(o.point[idx], np.sum(b**2, axis=1), minlength=self.n_pts)
         for i, info in self.gcp_info.items():
             if busy[i]:
@@ -1238,7 +1237,7 @@ class _Problem:
             A = J[0] / self.sigma[idx][:, None, None]
             A[~todo[self.obs.point[idx]]] = 0.0  # fixed points: nothing to re-fit
             accumulate_rays(A, np.zeros((idx.size, 2, 0)), np.zeros((idx.size, 2)), self.obs.point[idx], U,
-                            g_unused, np.zeros((0, 0)), np.zeros(0), np.zeros((idx.size, 3, 0)))
+                            g_unused, np.zeros((idx.size, 3, 0)))
             rows.append((idx, A))
         for i, info in self.gcp_info.items():
             U[i] += info
@@ -1343,8 +1342,12 @@ class _Problem:
             if fixed.any():
                 A_pt[fixed] = 0.0
             d = cols.size
-            N_img, g_img, Y = np.empty((d, d)), np.empty(d), np.empty((idx.size, 3, d))
-            accumulate_rays(A_pt, np.ascontiguousarray(A_cam), np.ascontiguousarray(e), pts, U, gp, N_img, g_img, Y)
+            A_cam = np.ascontiguousarray(A_cam)
+            e = np.ascontiguousarray(e)
+            Y = np.empty((idx.size, 3, d))
+            accumulate_rays(A_pt, A_cam, e, pts, U, gp, Y)
+            A2 = A_cam.reshape(-1, d)
+            N_img, g_img = A2.T @ A2, A2.T @ e.reshape(-1)
             N[np.ix_(cols, cols)] += N_img
             gc[cols] += g_img
             rows.append(ImageRows(m, idx, pts, cols, A_pt, A_cam, e, Y))

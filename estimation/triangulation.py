@@ -2544,14 +2544,19 @@ def _result(prob, block, values, active, priors, cam_priors, res, Rb, act, tests
         nb_s, red_s = st[2], st[3]
         dof_obs = np.zeros(K, int)
         dof_obs[act] = tests.dof
-        Cp = red_s.point_covariances()
         var_pts = nb_s["var"]
+        Ci = np.zeros((prob.n_pts, 3, 3))  # every point's inverse covariance, once
+        Cv = red_s.point_covariances()[var_pts]
+        try:
+            Ci[var_pts] = inv_sym3(Cv)
+        except np.linalg.LinAlgError:
+            Ci[var_pts] = np.linalg.inv(Cv)
         for r, B in zip(nb_s["rows"], red_s.point_effects()):
             sel_r = var_pts[r.points]
             if not sel_r.any():
                 continue
             pts_r, obs_r, B = r.points[sel_r], r.obs[sel_r], B[sel_r]
-            H = np.swapaxes(B, 1, 2) @ np.linalg.solve(Cp[pts_r], B)
+            H = np.swapaxes(B, 1, 2) @ Ci[pts_r] @ B
             rel = external_reliability(Rb[obs_r], 0.5 * (H + np.swapaxes(H, 1, 2)), dof_obs[obs_r],
                                        alpha=reliability_alpha)
             np.fmax.at(reliability, pts_r, rel)

@@ -27,7 +27,7 @@ def run_demo(out_dir="sensorgraph_demo", *, seed: int = 2013, n_gcp: int = 5, n_
              sigma_px: float = 0.5, bias_m: float = 10.0, verbose: bool = True) -> dict:
     """Run the demo; returns a dict of output paths and headline numbers."""
     from factors import read_rpc, write_rpc_txt
-    from studies.scenes import biased_rpc, rpc_block
+    from .simulate import biased_rpc, rpc_block
 
     from .intersection import intersect
     from .refinement import CheckPointStats, ground_sample_distance_m, refine_compensation

@@ -1152,8 +1152,8 @@ def nees_trial(models, n_points: int, sigma_px: float, seed, *, threads: int | N
     (n_points,) ndarray
     """
     from estimation.intersection import intersect
+    from estimation.simulate import rpc_scene
     from factors import metres_per_degree
-    from studies.scenes import rpc_scene
 
     if models and isinstance(next(iter(models)), dict):
         models = models_from_data(models)

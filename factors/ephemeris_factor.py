@@ -269,7 +269,7 @@ class CorrectionAdjustment:
 
 def _check_determined(model, p_ecef, col_row, sigma_px, idx, max_sigma_ratio):
     """Raise RankDeficiencyError for combinations determined worse than max_sigma_ratio x their DEFAULT sigma."""
-    from estimation.degeneracy import RankDeficiencyError, undetermined_directions
+    from .degeneracy import RankDeficiencyError, undetermined_directions
 
     _, _, _, J_t = model.project_ecef_jacobians(p_ecef, guess=(col_row[:, 0], col_row[:, 1]))
     J = J_t[:, :, idx].reshape(-1, idx.size) / sigma_px
@@ -531,7 +531,7 @@ def adjust_corrections(
 
 def _adjust_graph(model, frame, p, z, p_ecef, sigma_px, idx, names, with_prior, sig, gn_options):
     """The GTSAM path: one CustomFactor per control point, gauss_newton and Marginals."""
-    from estimation.solvers import gauss_newton
+    from .graph_solvers import gauss_newton
 
     key = gtsam.symbol("c", 0)
     graph = gtsam.NonlinearFactorGraph()

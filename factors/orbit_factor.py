@@ -424,7 +424,7 @@ def resect_orbit(
 
 
 def _rank_error(A, names, rank_rel_tol):
-    from estimation.degeneracy import RankDeficiencyError, undetermined_directions
+    from .degeneracy import RankDeficiencyError, undetermined_directions
 
     dirs = undetermined_directions(A, names, rel_tol=rank_rel_tol)  # Jacobi-scaled
     if dirs:
@@ -438,7 +438,7 @@ def _rank_error(A, names, rank_rel_tol):
 
 
 def _indeterminate(A, names, who):
-    from estimation.degeneracy import RankDeficiencyError, undetermined_directions
+    from .degeneracy import RankDeficiencyError, undetermined_directions
 
     d = undetermined_directions(A, names, rel_tol=1.0)[0]
     return RankDeficiencyError(
@@ -449,7 +449,7 @@ def _indeterminate(A, names, who):
 def _resect_graph(model0, frame, P, meas, sig, idx, names, sc, prior_sigmas, C, scales, rank_rel_tol, max_iter,
                   project_options):
     """The GTSAM path: returns (z, cov_z, points, residuals, error, iterations, converged)."""
-    from estimation.solvers import gauss_newton
+    from .graph_solvers import gauss_newton
 
     N = P.shape[0]
     k = idx.size

@@ -889,7 +889,7 @@ class _Problem:
         self._sensor_cache = {}
         self._checked = self._linearized = None
         self._stats = self._screened = None
-        self._last_px = self.meas.copy()  # each observation's last projection (`_remember`)
+        self._last_px = self.meas.copy()  # each observation's last projection (`_projection`)
         self._guessing = [bool(getattr(sn, "uses_guess", False)) for sn in self.sensors]
         # the camera priors as numpy vectors (the numpy path): mean and weight 1 / sigma^2 (0 = free)
         self.prior_mean = np.zeros(self.n_cam)
@@ -987,12 +987,8 @@ class _Problem:
         """Residuals (n, 2) px of observations ``idx`` of image m at points P (n, 3) and, when
         ``want``, their Jacobians (point (n, 2, 3), image (n, 2, d), IO (n, 2, j) or None).
         Raises _ProjectionFailure (with the observation indices) when a point cannot be projected."""
-        sn = self.sensor_at(m, values)
-        guess = self._last_px[idx] if self._guessing[m] else None  # iterative sensors start their solve there
-        pr = sn.project_jacobians(P, guess=guess) if want else sn.project(P, guess=guess)
+        pr = self._projection(m, values, P, idx, want)
         bad = pr.status != 0
-        if guess is not None:
-            self._remember(idx, pr.pixels, bad)
         if bad.any():
             raise _ProjectionFailure(f"image {self.images[m].id!r}: {int(bad.sum())} point(s) not imaged "
                                      f"(status {sorted(set(pr.status[bad].tolist()))})", idx[bad])
@@ -1003,13 +999,20 @@ class _Problem:
         J_io = pr.J_io[:, :, self.group_free[jg]] if jg is not None else None
         return res, (pr.J_point, pr.J_params, J_io)
 
-    def _remember(self, idx, pixels, bad):
-        """Keep the projected pixels of observations ``idx`` (where they projected) as the starting
-        pixels of their next projection: an iterative sensor's solve (the ephemeris model's Newton
-        on col, row to 1e-8 px) then takes 2 iterations instead of 3 from the measurements, as
-        the adjustment moves a projection by less than 0.1 px between evaluations."""
-        ok = ~bad & np.isfinite(pixels).all(axis=1)
-        self._last_px[idx[ok]] = pixels[ok]
+    def _projection(self, m, values, P, idx, want):
+        """Image m's `SensorProjection` of points P (n, 3) for observations ``idx`` (with Jacobians
+        when ``want``). A sensor whose projection is an iterative solve (``uses_guess``) starts
+        it at each observation's last projected pixel, and its new pixels are kept for the next
+        call: the ephemeris model's Newton on (col, row) to 1e-8 px then takes 1-2 iterations
+        instead of 3 from the measurements, as the adjustment moves a projection by less than
+        0.1 px between evaluations."""
+        sn = self.sensor_at(m, values)
+        guess = self._last_px[idx] if self._guessing[m] else None
+        pr = sn.project_jacobians(P, guess=guess) if want else sn.project(P, guess=guess)
+        if guess is not None:
+            ok = (pr.status == 0) & np.isfinite(pr.pixels).all(axis=1)
+            self._last_px[idx[ok]] = pr.pixels[ok]
+        return pr
 
     def residuals(self, values, active):
         """Residuals (K, 2) of the active observations (NaN for the others), pixels."""
@@ -1140,12 +1143,9 @@ class _Problem:
                 r, J = self.image_rows(m, values, P[o.point[idx]], idx, True)
                 Jp = J[0]
             else:
-                guess = self._last_px[idx] if self._guessing[m] else None
-                pr = self.sensor_at(m, values).project_jacobians(P[o.point[idx]], guess=guess)
+                pr = self._projection(m, values, P[o.point[idx]], idx, True)
                 r, Jp = pr.pixels - self.meas[idx], pr.J_point
                 bad = (pr.status != 0) | ~np.isfinite(r).all(axis=1) | ~np.isfinite(Jp).all(axis=(1, 2))
-                if guess is not None:
-                    self._remember(idx, pr.pixels, bad)
                 if bad.any():
                     c[o.point[idx[bad]]] = np.inf
                     keep = ~bad

@@ -102,6 +102,7 @@ _LAZY.update({name: "blunders" for name in (
     "robust_estimator", "robust_sqrt_weights", "robust_cost", "redundancy_blocks", "observation_tests",
     "select_rejections")})
 _LAZY.update({name: "nees" for name in ("NeesTests", "nees_tests")})
+_LAZY.update({name: "variance_components" for name in ("VarianceComponent", "PriorConflict", "prior_conflict")})
 
 __all__ = [*accuracy.__all__, *degeneracy.__all__, *fitting.__all__, *identifiability.__all__, *intersection.__all__,
            *local_intersection.__all__, *[n for n in recovery.__all__ if n not in fitting.__all__], *_LAZY]

@@ -43,9 +43,13 @@ from factors import (
 )
 
 from factors.compensation import DEFAULT_BIAS_SIGMA_M, default_compensation_sigmas_px, ground_sample_distance_m
+
+from . import variance_components as _vce
 from .accuracy import ce90_empirical, ce90_predicted, le90_empirical, le90_predicted, rmse
 from .degeneracy import RankDeficiencyError, undetermined_directions
+from .graph_redundancy import factor_leverages
 from .solvers import gauss_newton, marginal_information
+from .variance_components import group_redundancy, prior_conflict
 
 __all__ = [
     "BlockPoints",
@@ -203,7 +207,8 @@ class CompensationResult:
     params_px : (M, k) ndarray
         Estimated corrections per image (pixels), in `factors.compensation` order.
     sigma_px : (M, k) ndarray
-        Their a-priori standard deviations after adjustment.
+        Their standard deviations after adjustment (from `cov_params`; see
+        `covariance_basis`).
     cov_params : (M k, M k) ndarray
         Joint covariance of all corrections (image-major).
     models : list of RPCModel or None
@@ -221,6 +226,8 @@ class CompensationResult:
     check : CheckPointStats or None
     tie_points_lon_lat_h : (n_tie, 3) ndarray
     variance_factor : float
+        A-posteriori variance factor of the adjustment with the assumed sigmas (1 when
+        they are right; per group in `variance_components`).
     iterations : int
     frame : LocalFrame
     param_names : tuple of str
@@ -230,6 +237,21 @@ class CompensationResult:
     dof : int
         Degrees of freedom of `variance_factor` (observations and prior rows
         minus unknowns).
+    variance_components : tuple of VarianceComponent
+        Per observation group (rows > 0), the estimated variance factor, its sd and
+        whether the group was reweighted.
+    cov_params_a_priori : (M k, M k) ndarray
+        The corrections' covariance with the assumed sigmas (equal to `cov_params` when
+        no group was reweighted).
+    covariance_basis : str
+        Which sigmas `cov_params`, `sigma_px`, the check points and the leave-one-out
+        numbers use: "a-priori: ..." or "a-posteriori: ..." naming the estimated groups.
+    prior_sigma_px : (M, k) ndarray or None
+        The a-priori sigmas of the corrections used (after reweighting), pixels.
+    prior_conflicts : tuple of PriorConflict
+        Per image, its corrections against their prior (empty without priors).
+    warnings : tuple of str
+        One line each: weak datum, contradicted sigmas, prior-data conflict.
     """
 
     form: str
@@ -250,6 +272,12 @@ class CompensationResult:
     param_names: tuple = field(default=())
     refit_rms_px: np.ndarray = field(default_factory=lambda: np.zeros(0))
     dof: int = 0
+    variance_components: tuple = ()
+    cov_params_a_priori: np.ndarray | None = None
+    covariance_basis: str = "a-priori"
+    prior_sigma_px: np.ndarray | None = None
+    prior_conflicts: tuple = ()
+    warnings: tuple = ()
 
 
 def _rms(res):
@@ -277,8 +305,12 @@ def _initial_tie_points(models, points, obs, idx):
     return res
 
 
-def _solve_block(models, points, obs, form, sigmas, frame, use_points):
-    """One block adjustment; returns (params (M, k), cov (Mk, Mk), tie estimates, vf, iterations)."""
+def _solve_block(models, points, obs, form, sigmas, frame, use_points, group_stats=False, start=None):
+    """One block adjustment; returns (params (M, k), cov (Mk, Mk), tie estimates, vf, iterations)
+    and, with ``group_stats``, per group (image m's measurements, GCP coordinates, priors) the
+    whitened squared residuals, redundancy and rows (`estimation.graph_redundancy`), and the
+    solution's gtsam.Values, which ``start`` takes back as the first estimate of the same block
+    with other weights."""
     from factors import gcp_prior_factor
     from factors.sensor_factors import sensor_factor, sensor_prior_factor
     from factors.sensors import RPCSensor
@@ -289,10 +321,12 @@ def _solve_block(models, points, obs, form, sigmas, frame, use_points):
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     ckeys = [gtsam.symbol("a", m) for m in range(M)]
+    fgroup = []  # group of each factor: image m's measurements = m, GCP coordinates = M, priors = M + 1
     for m in range(M):
         values.insert(ckeys[m], np.zeros(k))
         if sigmas is not None:
             graph.add(sensor_prior_factor(ckeys[m], np.zeros(k), sigmas[m]))
+            fgroup.append(M + 1)
     role = points.role
     use = np.asarray(use_points, bool)
     gcp = np.flatnonzero(use & (role == "gcp"))
@@ -309,8 +343,12 @@ def _solve_block(models, points, obs, form, sigmas, frame, use_points):
             values.insert(pkey[i], p)
             graph.add(gcp_prior_factor(pkey[i], frame, lon_deg=points.lon_deg[i], lat_deg=points.lat_deg[i],
                                        h_m=points.h_m[i], cov_enu_m2=C))
+            fgroup.append(M)
     tie_est = np.zeros((0, 3))
-    if tie.size:
+    if tie.size and start is not None:
+        for i in tie:
+            pkey[i] = gtsam.symbol("t", int(i))
+    elif tie.size:
         ti = _initial_tie_points(models, points, obs, tie)
         bad = ~ti.ok
         if bad.any():
@@ -325,10 +363,14 @@ def _solve_block(models, points, obs, form, sigmas, frame, use_points):
         if p in pkey:
             graph.add(sensor_factor(sensors[m], ckeys[m], [c, r], s, point_key=pkey[p]))
             n_obs += 1
+            fgroup.append(m)
         elif p in fixed:
             graph.add(sensor_factor(sensors[m], ckeys[m], [c, r], s, point_m=fixed[p]))
             n_obs += 1
+            fgroup.append(m)
     names = [f"image{m}.{COMPENSATION_NAMES[j]}" for m in range(M) for j in compensation_indices(form)]
+    if start is not None:
+        values = start
     try:
         sol = gauss_newton(graph, values)
         marg = gtsam.Marginals(graph, sol.values)
@@ -349,7 +391,13 @@ def _solve_block(models, points, obs, form, sigmas, frame, use_points):
     n_meas = 2 * n_obs + (M * k if sigmas is not None else 0) + 3 * len([i for i in gcp if i in pkey])
     dof = n_meas - n_par
     vf = 2.0 * sol.error / dof if dof > 0 else float("nan")
-    return params, cov, tie, tie_est, (vf, dof), sol.iterations
+    out = (params, cov, tie, tie_est, (vf, dof), sol.iterations)
+    if not group_stats:
+        return out
+    h, rows, wss = factor_leverages(graph, sol.values, ckeys)
+    g = np.asarray(fgroup, int)
+    G = M + 2
+    return out + ((np.bincount(g, wss, G), group_redundancy(h, rows, g, G), np.bincount(g, rows, G)), sol.values)
 
 
 def _gcp_residuals(models, points, obs, params, form):
@@ -498,6 +546,7 @@ def refine_compensation(
     bias_sigma_m: float | None = None,
     leave_one_out: bool = True,
     refit: bool = True,
+    variance_components: str = "test",
 ) -> CompensationResult:
     """Image-space bias compensation of a block of RPC images, with GCPs, tie and check points.
 
@@ -518,6 +567,15 @@ def refine_compensation(
     refit : bool
         Where the correction cannot be folded into the RPC exactly, re-fit a
         cubic to the compensated model (`refit_compensated`).
+    variance_components : {"test", "always", "off"}
+        Variance component estimation over the groups "image m measurements", "GCP
+        coordinates" and "correction priors" (`estimation.variance_components`): every
+        group's factor is estimated and reported; with "test" the weights of a group are
+        re-estimated (Helmert iteration) where the data contradict its assumed sigma,
+        with "always" wherever it has the degrees of freedom, with "off" never. The
+        priors are never reweighted: each image's corrections are tested against them
+        (`prior_conflicts`, a warning where they conflict). The leave-one-out and
+        check-point numbers use the final weights.
 
     Returns
     -------
@@ -550,9 +608,41 @@ def refine_compensation(
                                  f"{MIN_GCPS[form]} per image")
     else:
         sig = np.broadcast_to(np.asarray(prior_sigmas_px, float), (M, k)).copy()
+    if variance_components not in _vce.MODES:
+        raise ValueError(f"`variance_components` must be one of {', '.join(_vce.MODES)}, got {variance_components!r}")
     frame = _frame_for(models)
     use = points.role != "check"
-    params, cov, tie, tie_est, (vf, dof), iters = _solve_block(models, points, obs, form, sig, frame, use)
+    groups = [f"image {m} measurements" for m in range(M)] + ["GCP coordinates", "correction priors"]
+
+    def scaled(scales):  # the inputs with group g's assumed covariance times scales[g]
+        o = dataclasses.replace(obs, sigma_px=obs.sigma_px * np.sqrt(scales[obs.image]))
+        pt = dataclasses.replace(points, cov_enu_m2=points.cov_enu_m2 * scales[M])
+        return o, pt, (None if sig is None else sig * np.sqrt(scales[M + 1]))
+
+    def solve(scales, previous=None):  # warm-started from the previous weights' solution
+        o, pt, s = scaled(scales)
+        out = _solve_block(models, pt, o, form, s, frame, use, group_stats=True,
+                           start=None if previous is None else previous[0][-1])
+        return (out, *out[-2])
+
+    state, first, comps = _vce.estimate(solve, groups, mode=variance_components, report_only=[M + 1])
+    params, cov, tie, tie_est, _, iters, _, _ = state[0]
+    cov_apriori = first[0][1]
+    vf, dof = first[0][4]
+    scales = np.array([c.factor if c.applied else 1.0 for c in comps])
+    obs_w, points_w, sig_w = scaled(scales)  # the weights the final numbers use
+    comps = tuple(c for c in comps if c.n_rows > 0)
+    applied = [c.group for c in comps if c.applied]
+    contradicted = [c.group for c in comps if not c.applied and np.isfinite(c.p_value) and c.p_value < _vce.ALPHA]
+    basis = ("a-posteriori: the sigmas of " + ", ".join(applied) + " were estimated (variance components)"
+             if applied else "a-priori: the assumed sigmas")
+    basis += ("; the data contradict the assumed sigmas of " + ", ".join(contradicted) + " (not reweighted)"
+              if contradicted else "" if applied else " (the data did not contradict them)")
+    conflicts = ()
+    if sig is not None:
+        conflicts = tuple(prior_conflict(f"image {m} corrections", params[m], np.zeros(k), np.diag(sig_w[m] ** 2),
+                                         cov[m * k:(m + 1) * k, m * k:(m + 1) * k]) for m in range(M))
+    warnings = _compensation_warnings(points, obs, use, comps, conflicts, M)
     zero = np.zeros((M, k))
     before, _ = _gcp_residuals(models, points, obs, zero, form)
     after, _ = _gcp_residuals(models, points, obs, params, form)
@@ -566,7 +656,7 @@ def refine_compensation(
                 use_g[g] = False
                 keep = obs.point != g
                 try:
-                    p_g, *_ = _solve_block(models, points, obs.subset(keep), form, sig, frame, use_g)
+                    p_g, *_ = _solve_block(models, points_w, obs_w.subset(keep), form, sig_w, frame, use_g)
                 except (RankDeficiencyError, ValueError):
                     continue
                 one = obs.subset(obs.point == g)
@@ -575,7 +665,7 @@ def refine_compensation(
                                                  points.h_m[g])
                     res.append([cc - c, rr - r])
             loo = _rms(np.array(res)) if res else float("nan")
-    check = _check_points(models, points, obs, params, cov, form)
+    check = _check_points(models, points, obs_w, params, cov, form)
     folded, refit_rms = [], []
     for i, m in enumerate(models):
         f = fold_compensation(m, params[i], form)
@@ -589,8 +679,35 @@ def refine_compensation(
         gcp_residuals_before_px=before, gcp_residuals_after_px=after, gcp_rms_px_before=_rms(before),
         gcp_rms_px_after=_rms(after), loo_rms_px=loo, check=check, tie_points_lon_lat_h=tie_est,
         variance_factor=vf, iterations=iters, frame=frame, param_names=tuple(COMPENSATION_NAMES[j] for j in idx),
-        refit_rms_px=np.array(refit_rms), dof=int(dof),
+        refit_rms_px=np.array(refit_rms), dof=int(dof), variance_components=comps, cov_params_a_priori=cov_apriori,
+        covariance_basis=basis, prior_sigma_px=sig_w, prior_conflicts=conflicts, warnings=warnings,
     )
+
+
+def _compensation_warnings(points, obs, use, comps, conflicts, M) -> tuple:
+    """The warnings a user must see with a compensation result (weak datum, sigmas the data
+    contradict, priors the data contradict), one line each."""
+    out = []
+    gcp_obs = (points.role[obs.point] == "gcp") & use[obs.point]
+    if not gcp_obs.any():
+        out.append("weak datum: no ground control; the corrections, and so the absolute position of every point, "
+                   "rest on the a-priori sigmas alone")
+    else:
+        bare = [m for m in range(M) if not np.any(gcp_obs & (obs.image == m))]
+        if bare:
+            out.append(f"weak datum: image(s) {bare} measure no GCP; their corrections rest on tie points and the "
+                       "a-priori sigmas")
+    for c in comps:
+        if np.isfinite(c.p_value) and c.p_value < _vce.ALPHA:
+            use_ = ("the covariances use the estimated sigmas" if c.applied else
+                    "not reweighted (" + c.note.split(";")[0] + "); the covariances use the assumed sigmas")
+            out.append(f"{c.group}: variance factor {c.factor:.3g} +- {c.sd:.2g} (sigmas {c.sigma_scale:.3g} x the "
+                       f"assumed; p = {c.p_value:.2g}): {use_}")
+    for t in conflicts:
+        if t.conflict:
+            out.append(f"prior-data conflict: {t.group} are {t.statistic:.1f} against their prior (chi2({t.dof}), "
+                       f"p = {t.p_value:.2g}); the a-priori sigmas look too small for this data")
+    return tuple(out)
 
 
 # ------------------------------------------------------------ ground polynomial

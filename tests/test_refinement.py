@@ -47,8 +47,9 @@ def test_quickbird_shift_with_surveyed_gcps():
     assert res.gcp_rms_px_after < 0.15
     np.testing.assert_allclose(res.params_px[0], [-3.0, -2.1], atol=0.1)
     assert res.loo_rms_px is not None and res.gcp_rms_px_after < res.loo_rms_px < 0.3
-    # one GCP's worth of information per coordinate: sigma = 1 px / sqrt(5)
-    np.testing.assert_allclose(res.sigma_px[0], [5**-0.5, 5**-0.5], rtol=1e-6)
+    # one GCP's worth of information per coordinate: sigma = 1 px / sqrt(5) with the assumed
+    # 1 px (the reported sigma_px uses the estimated one: tests/test_variance_components.py)
+    np.testing.assert_allclose(np.sqrt(np.diag(res.cov_params_a_priori)), [5**-0.5, 5**-0.5], rtol=1e-6)
 
 
 def test_too_few_gcps_name_the_minimum():

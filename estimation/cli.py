@@ -308,7 +308,7 @@ def _cmd_intersect(args) -> int:
     return 1 if bad else 0
 
 
-def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid"):
+def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma_px: float | None = None):
     """Read ground points and their image measurements for `refine`.
 
     CSV: header ``id, lon_deg, lat_deg, h_m`` then optional ``sigma_e_m,
@@ -320,13 +320,18 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid"):
     row_px`` also work). GeoJSON: Point features [lon, lat, h] whose
     properties carry ``ji`` = [col, row] (one image; orthority's convention,
     pixel centres) or ``images`` = {"k": [col, row], ...}, optionally ``id``,
-    ``role``, ``sigmas_enu_m`` and ``datum``.
+    ``role``, ``sigmas_enu_m``, ``sigma_px`` and ``datum``.
+
+    Measurement sigmas (pixels, the same for col and row): a ``sigma_px`` column
+    (CSV) or property (GeoJSON) per point, else the `sigma_px` argument, else
+    1 px, which the returned ``sigma_source`` says is implicit.
 
     Heights in ``egm96`` (above the EGM96 geoid) are converted to heights
     above the WGS84 ellipsoid here, h = H + N (`factors.geoid`).
 
-    Returns (BlockPoints, BlockObservations, datums): the points with
-    ellipsoidal heights, and the vertical datum each height was given in.
+    Returns (BlockPoints, BlockObservations, datums, sigma_source): the points
+    with ellipsoidal heights, the vertical datum each height was given in, and
+    where the measurement sigmas came from ("file", "option" or "implicit").
     """
     from estimation.refinement import BlockObservations, BlockPoints
     from factors.geoid import VERTICAL_DATUMS, to_ellipsoidal
@@ -345,7 +350,19 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid"):
         text = p.read_text()
     except OSError as exc:
         raise CLIError(f"{path}: cannot read: {exc.strerror}") from exc
-    ids, ll, sig, role, meas, datums = [], [], [], [], [], []
+    ids, ll, sig, role, meas, datums, spx = [], [], [], [], [], [], []
+
+    def point_sigma(value, where):
+        if value is None or (isinstance(value, str) and value.strip() == ""):
+            return None
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            v = float("nan")
+        if not (np.isfinite(v) and v > 0):
+            raise CLIError(f"{where}: `sigma_px` must be a positive number of pixels, got {value!r}")
+        return v
+
     if p.suffix.lower() in (".geojson", ".json"):
         try:
             feats = json.loads(text)["features"]
@@ -369,6 +386,7 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid"):
             ll.append((lon, lat, h))
             datums.append(row_datum(pr.get("datum"), where))
             sig.append(pr.get("sigmas_enu_m"))
+            spx.append(point_sigma(pr.get("sigma_px"), where))
             role.append(pr.get("role", "gcp"))
             meas.append(obs)
     else:
@@ -402,6 +420,7 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid"):
                     raise CLIError(f"{path}: line {ln}: sigma_e_m, sigma_n_m, sigma_u_m must be numbers") from None
             ids.append(rec["id"])
             datums.append(row_datum(rec.get("datum"), f"{path}: line {ln}"))
+            spx.append(point_sigma(rec.get("sigma_px"), f"{path}: line {ln}"))
             sig.append(s)
             role.append((rec.get("role") or "gcp").strip())
             meas.append(obs)
@@ -418,7 +437,11 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid"):
             if s.shape != (3,) or not np.all(s > 0):
                 raise CLIError(f"{path}: point {ids[i]!r}: sigmas must be 3 positive metres")
             cov[i] = np.diag(s**2)
-    pt, im, c, r = [], [], [], []
+    if sigma_px is not None and not (np.isfinite(sigma_px) and sigma_px > 0):
+        raise CLIError(f"`--sigma-px` must be a positive number of pixels, got {sigma_px!r}")
+    fallback = 1.0 if sigma_px is None else float(sigma_px)
+    source = "file" if any(v is not None for v in spx) else ("option" if sigma_px is not None else "implicit")
+    pt, im, c, r, sp = [], [], [], [], []
     for i, obs in enumerate(meas):
         for k, (cc, rr) in sorted(obs.items()):
             if not 0 <= k < n_images:
@@ -427,14 +450,15 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid"):
             im.append(k)
             c.append(cc)
             r.append(rr)
+            sp.append(fallback if spx[i] is None else spx[i])
     ll = np.array(ll)
     try:
         h = to_ellipsoidal(ll[:, 0], ll[:, 1], ll[:, 2], datums)  # heights above the ellipsoid from here on
         pts = BlockPoints(tuple(ids), ll[:, 0], ll[:, 1], h, np.array(role, dtype=object), cov)
-        obs = BlockObservations(np.array(pt), np.array(im), np.array(c), np.array(r), np.ones(len(pt)))
+        obs = BlockObservations(np.array(pt), np.array(im), np.array(c), np.array(r), np.array(sp))
     except ValueError as exc:
         raise CLIError(f"{path}: {exc}") from exc
-    return pts, obs, datums
+    return pts, obs, datums, source
 
 
 def _datum_name(value: str, option: str) -> str:
@@ -487,14 +511,49 @@ def _write_model(model, src: str, out_dir: Path, fmt: str | None):
     return str(path), fmt
 
 
+def _image_names(text: str, files) -> str:
+    """A library message's "image m" with the file it is, for the command line."""
+    import re
+
+    return re.sub(r"\bimage (\d+)\b", lambda mo: f"image {mo.group(1)} ({files[int(mo.group(1))]})"
+                  if int(mo.group(1)) < len(files) else mo.group(0), text)
+
+
+def _compensation_report(r, files) -> dict:
+    """report.json sections of a compensation result: estimates with sd, the full covariance
+    (final and with the assumed sigmas), the priors used, variance components, prior tests."""
+    M = len(files)
+    names = [f"image{m}.{n}" for m in range(M) for n in r.param_names]
+    sec = {
+        "parameters": [{"image": files[m], **{n: {"value": float(v), "sd": float(sd)}
+                                              for n, v, sd in zip(r.param_names, r.params_px[m], r.sigma_px[m])}}
+                       for m in range(M)],
+        "covariance_basis": r.covariance_basis,
+        "parameter_covariance_px2": {"names": names, "matrix": r.cov_params.tolist(),
+                                     "basis": r.covariance_basis},
+        "parameter_covariance_a_priori_px2": {"names": names, "matrix": r.cov_params_a_priori.tolist(),
+                                              "basis": "a-priori: the assumed sigmas"},
+        "prior_sigmas_px": None if r.prior_sigma_px is None else [
+            {"image": files[m], **dict(zip(r.param_names, map(float, r.prior_sigma_px[m])))} for m in range(M)],
+        "variance_components": [{**c.as_dict(), "group": _image_names(c.group, files)}
+                                for c in r.variance_components],
+        "prior_conflicts": [{**t.as_dict(), "group": _image_names(t.group, files)} for t in r.prior_conflicts],
+    }
+    return sec
+
+
 def _cmd_refine(args) -> int:
     from estimation.degeneracy import RankDeficiencyError
     from estimation.refinement import refine_compensation, refine_ground_polynomial, refine_refit
 
     datum = _datum_name(args.vertical_datum, "--vertical-datum")
     models = [_load(f) for f in args.rpc]
-    pts, obs, datums = read_gcps(args.gcps, len(models), datum)
+    pts, obs, datums, sigma_source = read_gcps(args.gcps, len(models), datum, args.sigma_px)
     out = Path(args.out)
+    warnings = []
+    if sigma_source == "implicit":
+        warnings.append("image measurement sigma not given (no `sigma_px` column or property, no --sigma-px): "
+                        "1 px assumed (the variance components below say whether the data agree)")
     report: dict = {"method": args.method, "images": args.rpc, "gcps_file": args.gcps,
                     "n_gcp": int((pts.role == "gcp").sum()), "n_check": int((pts.role == "check").sum()),
                     "n_tie": int((pts.role == "tie").sum()), "vertical_datum": _datum_report(datums),
@@ -503,14 +562,14 @@ def _cmd_refine(args) -> int:
         # everything is computed before anything is written: a failure leaves no half-written folder
         if args.method in ("shift", "shift-drift", "affine"):
             priors = None if args.no_priors else "default"
-            r = refine_compensation(models, pts, obs, form=args.method, prior_sigmas_px=priors)
+            r = refine_compensation(models, pts, obs, form=args.method, prior_sigmas_px=priors,
+                                    variance_components=args.variance_components)
             out.mkdir(parents=True, exist_ok=True)
             report.update(gcp_rms_px_before=r.gcp_rms_px_before, gcp_rms_px_after=r.gcp_rms_px_after,
-                          loo_rms_px=r.loo_rms_px, variance_factor=r.variance_factor)
-            report["parameters"] = [
-                {"image": args.rpc[m], **{n: {"value": float(v), "sd": float(sd)}
-                                          for n, v, sd in zip(r.param_names, r.params_px[m], r.sigma_px[m])}}
-                for m in range(len(models))]
+                          loo_rms_px=r.loo_rms_px, variance_factor_a_priori_weights=r.variance_factor,
+                          variance_factor=r.variance_factor, measurement_sigma_px_source=sigma_source)
+            report.update(_compensation_report(r, args.rpc))
+            warnings += [_image_names(w, args.rpc) for w in r.warnings]
             written = []
             for m, (src, fm) in enumerate(zip(args.rpc, r.models)):
                 if fm is None:
@@ -553,7 +612,10 @@ def _cmd_refine(args) -> int:
             mean_nees=t.mean_nees, mean_nees_band_95=list(t.mean_nees_band_95), mean_nees_p_value=t.mean_nees_p_value,
             nees_basis=t.basis, joint_nees=None if t.joint_nees_dof == 0 else t.joint_nees,
             joint_nees_dof=t.joint_nees_dof, joint_nees_p_value=None if t.joint_nees_dof == 0 else t.joint_nees_p_value)
+    report["warnings"] = warnings
     (out / "report.json").write_text(json.dumps(report, indent=1, default=float))
+    for w in warnings:
+        print(f"sensorgraph: warning: {w}", file=sys.stderr)
     b, a = report.get("gcp_rms_px_before"), report.get("gcp_rms_px_after")
     if b is not None:
         print(f"GCP residuals {b:.3f} px RMS before, {a:.3f} px after; report: {out / 'report.json'}")
@@ -842,6 +904,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "a `datum` column (CSV) or property (GeoJSON) overrides it per point")
     a.add_argument("--no-priors", action="store_true",
                    help="no a-priori sigmas on the corrections (then each image needs enough GCPs)")
+    a.add_argument("--sigma-px", type=float, default=None,
+                   help="image measurement sigma, pixels, where the GCP file has no `sigma_px` (default 1, "
+                        "with a warning)")
+    a.add_argument("--variance-components", default="test", choices=("test", "always", "off"),
+                   help="estimate the sigma of each observation group (each image's measurements, the GCP "
+                        "coordinates, the priors) and reweight: `test` (default) where the data contradict the "
+                        "assumed sigma, `always` wherever estimable, `off` report only")
     a.set_defaults(func=_cmd_refine)
 
     a = sub.add_parser(

@@ -165,6 +165,56 @@ def test_refine_quickbird_geojson(tmp_path):
     assert np.sqrt(np.mean((c - ji[:, 0]) ** 2 + (r - ji[:, 1]) ** 2)) < 0.15
 
 
+def test_refine_quickbird_default_priors_estimates_the_sigma(tmp_path, capsys):
+    """Issue 16's case through the CLI: default priors and no stated measurement sigma. The
+    measurement group's sigma is estimated (about 0.1 px, not the implicit 1 px), the shift
+    reaches the no-prior answer within 0.01 px, and report.json and stderr say so; the full
+    covariance and the priors used are in the report. With ``--sigma-px 0.1`` the implicit-
+    sigma warning goes and the data agree with the stated sigma."""
+    import json
+
+    rpc = str(rpc_path("orthority_qb02_basic1b_geotiff_rpc.json"))
+    gcps = str(rpc_path("orthority_qb02_basic1b_gcps.geojson"))
+    assert main(["refine", rpc, "--gcps", gcps, "--no-priors", "--out", str(tmp_path / "free")]) == 0
+    free = json.loads((tmp_path / "free" / "report.json").read_text())
+    capsys.readouterr()
+    assert main(["refine", rpc, "--gcps", gcps, "--out", str(tmp_path / "def")]) == 0
+    err = capsys.readouterr().err
+    rep = json.loads((tmp_path / "def" / "report.json").read_text())
+    for n in ("a0_px", "b0_px"):
+        assert abs(rep["parameters"][0][n]["value"] - free["parameters"][0][n]["value"]) < 0.01
+    assert rep["gcp_rms_px_after"] <= 0.11
+    vc = rep["variance_components"][0]
+    assert vc["applied"] and 0.05 < vc["sigma_scale"] < 0.15 and "measurements" in vc["group"]
+    assert rep["covariance_basis"].startswith("a-posteriori")
+    assert rep["measurement_sigma_px_source"] == "implicit"
+    assert any("1 px assumed" in w for w in rep["warnings"]) and "1 px assumed" in err
+    assert "variance factor" in err and "estimated sigmas" in err
+    cov = np.array(rep["parameter_covariance_px2"]["matrix"])
+    np.testing.assert_allclose(np.sqrt(np.diag(cov)), [rep["parameters"][0]["a0_px"]["sd"]] * 2, rtol=1e-9)
+    assert rep["prior_sigmas_px"][0]["a0_px"] > 0 and rep["prior_conflicts"][0]["conflict"] is False
+    capsys.readouterr()
+    assert main(["refine", rpc, "--gcps", gcps, "--sigma-px", "0.1", "--out", str(tmp_path / "s")]) == 0
+    rep = json.loads((tmp_path / "s" / "report.json").read_text())
+    assert rep["measurement_sigma_px_source"] == "option" and not rep["warnings"]
+    assert not rep["variance_components"][0]["applied"]
+    assert "consistent" in rep["variance_components"][0]["note"]
+    assert main(["refine", rpc, "--gcps", gcps, "--sigma-px", "-1", "--out", str(tmp_path / "x")]) == 2
+
+
+def test_refine_reads_sigma_px_per_point(tmp_path):
+    from estimation.cli import CLIError, read_gcps
+
+    f = tmp_path / "g.csv"
+    f.write_text("id,lon_deg,lat_deg,h_m,sigma_px,col_px,row_px\na,1,2,3,0.25,10,20\nb,1,2,3,,11,21\n")
+    _, obs, _, source = read_gcps(str(f), 1, sigma_px=0.7)
+    np.testing.assert_allclose(obs.sigma_px, [0.25, 0.7])
+    assert source == "file"
+    f.write_text("id,lon_deg,lat_deg,h_m,sigma_px,col_px,row_px\na,1,2,3,zero,10,20\n")
+    with pytest.raises(CLIError, match="line 2: `sigma_px` must be a positive number"):
+        read_gcps(str(f), 1)
+
+
 def test_refine_csv_block_with_check_points(tmp_path):
     import json
 

@@ -568,8 +568,8 @@ def refine_compensation(
         Where the correction cannot be folded into the RPC exactly, re-fit a
         cubic to the compensated model (`refit_compensated`).
     variance_components : {"test", "always", "off"}
-        Variance component estimation over the groups "image m measurements", "GCP
-        coordinates" and "correction priors" (`estimation.variance_components`): every
+        Variance component estimation over the groups "image measurements" (all images
+        pooled), "GCP coordinates" and "correction priors" (`estimation.variance_components`): every
         group's factor is estimated and reported; with "test" the weights of a group are
         re-estimated (Helmert iteration) where the data contradict its assumed sigma,
         with "always" wherever it has the degrees of freedom, with "off" never. The
@@ -612,20 +612,22 @@ def refine_compensation(
         raise ValueError(f"`variance_components` must be one of {', '.join(_vce.MODES)}, got {variance_components!r}")
     frame = _frame_for(models)
     use = points.role != "check"
-    groups = [f"image {m} measurements" for m in range(M)] + ["GCP coordinates", "correction priors"]
+    # the images' measurements pooled: images that share their tie points separate their sigmas
+    # poorly (per-image factors on tri-stereo blocks scattered 4 sd beyond their reported sd)
+    groups = ["image measurements", "GCP coordinates", "correction priors"]
 
     def scaled(scales):  # the inputs with group g's assumed covariance times scales[g]
-        o = dataclasses.replace(obs, sigma_px=obs.sigma_px * np.sqrt(scales[obs.image]))
-        pt = dataclasses.replace(points, cov_enu_m2=points.cov_enu_m2 * scales[M])
-        return o, pt, (None if sig is None else sig * np.sqrt(scales[M + 1]))
+        o = dataclasses.replace(obs, sigma_px=obs.sigma_px * np.sqrt(scales[0]))
+        pt = dataclasses.replace(points, cov_enu_m2=points.cov_enu_m2 * scales[1])
+        return o, pt, (None if sig is None else sig * np.sqrt(scales[2]))
 
     def solve(scales, previous=None):  # warm-started from the previous weights' solution
         o, pt, s = scaled(scales)
         out = _solve_block(models, pt, o, form, s, frame, use, group_stats=True,
                            start=None if previous is None else previous[0][-1])
-        return (out, *out[-2])
+        return (out, *(np.array([a[:M].sum(), a[M], a[M + 1]]) for a in out[-2]))
 
-    state, first, comps = _vce.estimate(solve, groups, mode=variance_components, report_only=[M + 1])
+    state, first, comps = _vce.estimate(solve, groups, mode=variance_components, report_only=[2])
     params, cov, tie, tie_est, _, iters, _, _ = state[0]
     cov_apriori = first[0][1]
     vf, dof = first[0][4]

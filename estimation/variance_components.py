@@ -73,7 +73,11 @@ class VarianceComponent:
         Estimated variance factor relative to the a-priori weights (1 when they are right;
         the sigmas are ``sqrt(factor)`` times the assumed ones). NaN when ``redundancy`` is 0.
     sd : float
-        Its standard deviation, ``factor * sqrt(2 / redundancy)``.
+        Its standard deviation, ``factor * sqrt(2 / redundancy)``: Foerstner's approximation,
+        right for a group whose rows share no unknowns with other groups' (or share them with
+        much better determined ones); where groups share the unknowns (images that see the
+        same tie points and nothing else) their factors are correlated and scatter more,
+        up to about twice this on a three-image toy block.
     p_value : float
         Two-sided p-value of the a-priori weights (chi-square test of the first estimate).
     applied : bool
@@ -183,33 +187,35 @@ def estimate(solve: Callable, groups: Sequence[str], *, mode: str = "test", max_
     estimable = r0 >= MIN_REDUNDANCY
     fixed = np.zeros(G, bool)
     fixed[list(report_only)] = True
-    if mode == "off":
-        apply = np.zeros(G, bool)
-    elif mode == "always":
-        apply = estimable.copy()
-    else:
-        apply = estimable & (p0 < ALPHA)
-    apply &= ~fixed
-    state, r, factor = first, r0, f0.copy()
-    settled = True
-    if apply.any():
-        settled = False
-        for _ in range(max_iter):
-            scales = np.where(apply, scales * np.where(apply, factor, 1.0), 1.0)
-            state = solve(scales, state)
-            _, wss, r, _ = state
-            with np.errstate(divide="ignore", invalid="ignore"):
-                rel = np.where(np.asarray(r) > 0, np.asarray(wss) / np.asarray(r), np.nan)
-            factor = np.where(apply, rel, f0)
-            if np.all(np.abs(factor[apply] - 1.0) < tol):
-                settled = True
-                break
-        total = np.where(apply, scales * factor, f0)
-    else:
-        total = f0
+    cand = estimable & ~fixed
+    apply = np.zeros(G, bool)
+    state, r, total, settled = first, r0, f0.copy(), True
+    p_it = np.full(G, np.nan)  # p-value of the iterated factor, where the groups were iterated
+    if mode == "always" and cand.any():
+        apply = cand
+        state, total, r, settled = _helmert(solve, first, np.ones(G), apply, f0, max_iter, tol)
+    elif mode == "test" and (cand & (p0 < ALPHA)).any():
+        # iterate every estimable group (one group's wrong sigma leaks into the others' residuals,
+        # so the first estimates of the others are biased), then keep the scaling only where the
+        # iterated factor still contradicts the assumed sigma
+        it_state, it_total, it_r, settled = _helmert(solve, first, np.ones(G), cand, f0, max_iter, tol)
+        p_it = np.array([two_sided_p(rg * fg, rg) if c else np.nan for rg, fg, c in zip(it_r, it_total, cand)])
+        apply = cand & (p_it < ALPHA)
+        state, total, r = it_state, it_total, it_r
+        if apply.any() and not np.array_equal(apply, cand):
+            state, total_k, r, settled = _helmert(solve, it_state, np.where(apply, it_total, 1.0), apply,
+                                                  np.ones(G), max_iter, tol)
+            total = np.where(apply, total_k, it_total)
+        elif not apply.any():
+            state = first
+    # the groups at their assumed weights: their factor from the final adjustment's residuals
+    _, wss_f, r, _ = state
+    r = np.asarray(r, float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        total = np.where(apply, total, np.where(r > 0, np.asarray(wss_f, float) / r, np.nan))
     comps = []
     for g in range(G):
-        rg = float(r[g] if apply[g] else r0[g])
+        rg = float(r[g])
         fg = float(total[g])
         sd = float(fg * np.sqrt(2.0 / rg)) if rg > 0 else float("nan")
         if apply[g]:
@@ -218,6 +224,9 @@ def estimate(solve: Callable, groups: Sequence[str], *, mode: str = "test", max_
                     f"weights scaled (mode 'always'): sigmas {np.sqrt(fg):.3g} x the assumed ones")
             if not settled:
                 note += f"; not settled after {max_iter} reweightings"
+        elif np.isfinite(p_it[g]):
+            note = (f"consistent with the assumed sigma once the other groups were reweighted (iterated factor "
+                    f"{fg:.3g}, p = {p_it[g]:.2g}); assumed weights kept")
         elif not estimable[g]:
             note = (f"not estimable: redundancy {r0[g]:.2g} < {MIN_REDUNDANCY:g} (too few degrees of freedom); "
                     "assumed weights kept")
@@ -295,3 +304,22 @@ def prior_conflict(group: str, estimate, prior_mean, cov_prior, cov_post, *, alp
     t = float(np.sum((Q[:, keep].T @ d) ** 2 / lam[keep]))
     p = float(stats.chi2.sf(t, dof))
     return PriorConflict(group, t, dof, p, bool(p < alpha))
+
+
+def _helmert(solve, state, scales, apply, factor, max_iter, tol):
+    """Iterate ``scales[g] *= factor[g]`` over the groups ``apply`` until every applied factor is
+    within ``tol`` of 1; returns (state, total factors, redundancies, settled)."""
+    scales = np.asarray(scales, float).copy()
+    factor = np.asarray(factor, float)
+    r = np.asarray(state[2], float)
+    for _ in range(max_iter):
+        scales = np.where(apply, scales * factor, scales)
+        state = solve(scales, state)
+        _, wss, r, _ = state
+        r = np.asarray(r, float)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            factor = np.where(r > 0, np.asarray(wss, float) / r, np.nan)
+        factor = np.where(apply, factor, 1.0)
+        if np.all(np.abs(factor[apply] - 1.0) < tol):
+            return state, np.where(apply, scales * factor, scales), r, True
+    return state, np.where(apply, scales * factor, scales), r, False

@@ -174,10 +174,10 @@ def test_quickbird_default_priors_reach_the_no_prior_answer():
     assert np.max(np.abs(off.params_px - free.params_px)) > 0.1  # the problem this solves
     assert r.gcp_rms_px_after <= 0.11
     img = r.variance_components[0]
-    assert img.group == "image 0 measurements" and img.applied and 0.05 < img.sigma_scale < 0.15
+    assert img.group == "image measurements" and img.applied and 0.05 < img.sigma_scale < 0.15
     assert img.redundancy == pytest.approx(8.0, abs=0.01)  # 10 rows - 2 shifts, the prior adds ~0
-    assert r.covariance_basis.startswith("a-posteriori") and "image 0 measurements" in r.covariance_basis
-    assert any("image 0 measurements: variance factor" in w for w in r.warnings)
+    assert r.covariance_basis.startswith("a-posteriori") and "image measurements" in r.covariance_basis
+    assert any("image measurements: variance factor" in w for w in r.warnings)
     # the a-posteriori sd: the shift's sd is the estimated sigma over sqrt(5) GCPs
     np.testing.assert_allclose(r.sigma_px[0], img.sigma_scale / np.sqrt(5), rtol=0.02)
     np.testing.assert_allclose(np.sqrt(np.diag(r.cov_params_a_priori)), off.sigma_px[0], rtol=1e-6)
@@ -217,8 +217,8 @@ def test_right_prior_and_sigma_leave_the_answer_unchanged():
 @pytest.mark.parametrize("assumed", [0.3, 3.0])
 @pytest.mark.parametrize("trials", [2, pytest.param(30, marks=pytest.mark.slow)])
 def test_reweighted_covariances_are_calibrated(assumed, trials):
-    """Measurement sigmas assumed 0.3x and 3x the true 0.5 px: every image group is reweighted
-    to the true sigma (within 4 sd) and the check points' joint NEES (their cross-covariances
+    """Measurement sigmas assumed 0.3x and 3x the true 0.5 px: the images' measurement group is
+    reweighted to the true sigma (within 4 sd) and the check points' joint NEES (their cross-covariances
     through the shared corrections), summed over trials, is inside its two-sided 99.8 %
     chi-square band; with the assumed sigmas (mode "off") it is far outside."""
     rng = np.random.default_rng(int(22 + 10 * assumed))
@@ -226,8 +226,8 @@ def test_reweighted_covariances_are_calibrated(assumed, trials):
     for _ in range(trials):
         vendor, pts, obs = _sim_block(rng, assumed=assumed)
         r = refine_compensation(vendor, pts, obs, form="shift", leave_one_out=False)
-        for c in r.variance_components[:3]:
-            assert c.applied and abs(c.factor - assumed**-2) < 4 * c.sd, c
+        c = r.variance_components[0]
+        assert c.group == "image measurements" and c.applied and abs(c.factor - assumed**-2) < 4 * c.sd, c
         t = r.check.tests()
         total += t.joint_nees
         dof += t.joint_nees_dof

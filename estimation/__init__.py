@@ -91,7 +91,7 @@ _LAZY.update({name: "demo" for name in ("DEMO_DATA", "run_demo")})
 _LAZY.update({name: "triangulation" for name in (
     "SENSORS", "BLOCK_FORMAT", "DEFAULT_PRIOR_SIGMAS", "BlockImage", "IOGroup", "Block", "read_block", "write_block",
     "image_prior_sigmas", "default_io_sigmas", "io_prior_sigmas", "BlockKeys", "build_graph", "ImageAdjustment",
-    "IOAdjustment", "ObservationRecord", "TriangulationResult", "triangulate")})
+    "IOAdjustment", "ObservationRecord", "TriangulationResult", "triangulate", "adjust_block")})
 _LAZY.update({name: "block_backends" for name in (
     "BLOCK_BACKENDS", "BLOCK_COVARIANCES", "RPCBlockResult", "adjust_rpc_block", "linearize_rpc_observations",
     "initial_block_points")})

@@ -704,7 +704,8 @@ def _cmd_triangulate(args) -> int:
         raise CLIError(f"{args.block}: {exc}") from exc
     try:
         r = triangulate(block, robust=None if args.robust == "none" else args.robust,
-                        snooping_alpha=None if args.no_snooping else args.alpha)
+                        snooping_alpha=None if args.no_snooping else args.alpha,
+                        variance_components=args.variance_components)
     except (ValueError, RankDeficiencyError) as exc:
         raise CLIError(str(exc)) from exc
     out = Path(args.out)
@@ -719,7 +720,11 @@ def _cmd_triangulate(args) -> int:
                      located=bool(x.located)) for x in r.rejected]
     params = [{"image": im.id, **{n: {"value": float(v), "sd": float(sd)}
                                    for n, v, sd in zip(im.param_names, im.values, im.sigmas)}} for im in r.images]
-    sections = [_parameter_section(r), _prior_dominated_section(r),
+    warnings = list(r.warnings)
+    if block_sigma_implicit(args.block):
+        warnings.insert(0, "image measurement sigma not given for every observation (no `sigma_px`): 1 px assumed "
+                           "where missing (see the variance components)")
+    sections = [_warnings_section(warnings), _variance_section(r), _parameter_section(r), _prior_dominated_section(r),
                 {"title": "Heights", "note": f"Input point heights: {_block_datum(args.block)} (converted on reading). "
                  "Every height written (points.csv h_m, the adjusted models) is in metres above the WGS84 "
                  "ellipsoid."}]
@@ -735,6 +740,8 @@ def _cmd_triangulate(args) -> int:
                "iterations": r.iterations, "rounds": r.rounds,
                "converged": r.converged, "residual_rms_px": r.residual_rms_px,
                "check_nees_joint": r.check_nees_joint, "check_nees_dof": r.check_nees_dof, "message": r.message,
+               "warnings": warnings, "covariance_basis": r.covariance_basis,
+               "variance_components": [c.as_dict() for c in r.variance_components],
                "unlocatable_points": {"ids": list(r.unlocatable_points),
                                       "note": "a blunder was detected but could not be told from the point's other "
                                               "rays: every ray rejected (located = false), the point not estimated"},
@@ -762,11 +769,22 @@ def _cmd_triangulate(args) -> int:
                         *(repr(float(C[i, a, b])) for a, b in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))),
                         f"{rel[i]:.1f}", flag])
     print(to_markdown(rep))
+    for w in warnings:
+        print(f"sensorgraph: warning: {w}", file=sys.stderr)
     print(f"{len(r.rejected)} observation(s) rejected"
           + (f" ({sum(not x.located for x in r.rejected)} with {len(r.unlocatable_points)} point(s) whose blunder "
              f"could not be located: {', '.join(r.unlocatable_points[:10])})" if r.unlocatable_points else "")
           + f"; report written to {Path(paths['html']).resolve()}")
     return 0
+
+
+def block_sigma_implicit(path) -> bool:
+    """Whether some observation of a block file has no ``sigma_px`` (it then defaults to 1 px)."""
+    try:
+        d = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return any(isinstance(o, dict) and "sigma_px" not in o for o in d.get("observations") or [])
 
 
 def _block_datum(path) -> str:
@@ -794,6 +812,26 @@ def _parameter_section(r) -> dict:
             "note": "Sigmas are a-priori covariances propagated to the solution (not scaled by the variance "
                     "factor).", "columns": ["image", "sensor", "parameter", "unit", "correction", "sd", "prior_sd"],
             "rows": rows}
+
+
+def _warnings_section(warnings) -> dict | None:
+    """The warnings a user must read before trusting the numbers, one row each."""
+    if not warnings:
+        return None
+    return {"title": "Warnings", "note": "Read these before using the numbers below.", "columns": ["warning"],
+            "rows": [{"warning": w} for w in warnings]}
+
+
+def _variance_section(r) -> dict | None:
+    """Variance components: the estimated factor of each group's assumed sigmas."""
+    if not r.variance_components:
+        return None
+    rows = [{"group": c.group, "factor": f"{c.factor:.3g}", "sd": f"{c.sd:.2g}", "redundancy": f"{c.redundancy:.1f}",
+             "reweighted": "yes" if c.applied else "no", "note": c.note} for c in r.variance_components]
+    return {"title": "Variance components",
+            "note": "Estimated variance factor of each group's assumed sigmas (1 when they are right; the sigmas are "
+                    "sqrt(factor) times the assumed ones). Covariances: " + r.covariance_basis + ".",
+            "columns": ["group", "factor", "sd", "redundancy", "reweighted", "note"], "rows": rows}
 
 
 def _prior_dominated_section(r) -> dict | None:
@@ -933,6 +971,10 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--write-rpc", action="store_true",
                    help="also write an RPC (_rpc.txt, fitted to the adjusted model, Tao and Hu) for every rigorous "
                         "image, for GDAL users")
+    a.add_argument("--variance-components", default="off", choices=("off", "test", "always"),
+                   help="the measurement sigma of each sensor kind is always estimated and reported; `test` re-runs "
+                        "the adjustment with the sigmas the data contradict replaced by their estimates, `always` "
+                        "with every estimable one (default off: the assumed sigmas)")
     a.set_defaults(func=_cmd_triangulate)
 
     a = sub.add_parser("fit-rpc", help="fit an RPC of a chosen order/form to an RPC (terrain-independent grid)",

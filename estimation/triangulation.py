@@ -153,6 +153,7 @@ __all__ = [
     "ObservationRecord",
     "TriangulationResult",
     "triangulate",
+    "adjust_block",
 ]
 
 SENSORS = tuple(SENSOR_KINDS)
@@ -1809,6 +1810,17 @@ class TriangulationResult:
     dropped : tuple of int
         Observations dropped with their under-determined points.
     message : str
+    variance_components : tuple of estimation.variance_components.VarianceComponent
+        Per sensor kind ("<kind> measurements") and for all priors together (image, IO and
+        GCP rows, "priors"; reported, never reweighted), the estimated variance factor of
+        the assumed sigmas with its sd and whether the group was reweighted
+        (``variance_components`` of `triangulate`).
+    covariance_basis : str
+        Which sigmas the covariances use: "a-priori: ..." (the assumed ones) or
+        "a-posteriori: ..." naming the images whose sigmas were estimated.
+    warnings : tuple of str
+        One line each: weak datum (no control), sigmas the data contradict, a variance
+        factor far from 1.
     timings_s : dict
         Wall time of each phase of `triangulate`, seconds (`TIMING_PHASES`: setup, initial_points,
         rank_check, adjustment (every Gauss-Newton iteration), tests (screening and redundancy),
@@ -1873,7 +1885,11 @@ class TriangulationResult:
     unlocatable_points: tuple = ()
     unverifiable_points: tuple = ()
     points_reliability: np.ndarray | None = None
+    variance_components: tuple = ()
+    covariance_basis: str = "a-priori: the assumed sigmas"
+    warnings: tuple = ()
     timings_s: dict = field(default_factory=dict, compare=False)
+    _group_stats: Any = field(repr=False, compare=False, default=None)
     keys: BlockKeys = field(repr=False, compare=False, default=None)
     values: Any = field(repr=False, compare=False, default=None)
     _marginals: Any = field(repr=False, compare=False, default=None)
@@ -2026,7 +2042,81 @@ def _two_sided_chi2(x, dof):
     return float(2.0 * min(chi2.cdf(x, dof), chi2.sf(x, dof)))
 
 
-def triangulate(
+def triangulate(block: Block, *, variance_components: str = "off", **options) -> TriangulationResult:
+    """Adjust a multi-sensor block with blunder detection, and estimate how well each image's
+    measurements were weighted.
+
+    Parameters
+    ----------
+    block : Block
+    variance_components : {"off", "test", "always"}
+        The variance factor (measurement sigma over the assumed one, squared) of each
+        sensor kind's measurements ("frame measurements", "rpc measurements", ...) is
+        estimated from the residuals and redundancy numbers of the adjustment and reported
+        (`estimation.variance_components`), with a warning where the data contradict the
+        assumed sigma. "off" (default) keeps the assumed sigmas: the covariances are
+        a-priori. "test" re-runs the whole adjustment, blunder detection included, with the
+        contradicted groups' sigmas scaled, until the estimates settle (Helmert iteration,
+        a few re-runs), and "always" does so for every group with the degrees of freedom;
+        the covariances are then a-posteriori. The priors (image, IO and GCP rows) are
+        estimated as one group and never reweighted. Groups are per sensor kind, not per
+        image: images that share every tie point separate their sigmas poorly (on a
+        three-image toy block per-image factors, iterated, drifted to 0.03 where the truth
+        was 0.09, and the check points came out overconfident), while a kind's images
+        pooled are well determined.
+    **options
+        As `adjust_block` (robust stage, snooping, solver, backend, threads, ...).
+
+    Returns
+    -------
+    TriangulationResult
+        With ``variance_components``, ``covariance_basis`` and ``warnings``.
+    """
+    from . import variance_components as vce
+
+    if variance_components not in vce.MODES:
+        raise ValueError(f"`variance_components` must be one of {', '.join(vce.MODES)}, "
+                         f"got {variance_components!r}")
+    kinds = sorted({im.sensor for im in block.images})
+    kind_of = np.array([kinds.index(im.sensor) for im in block.images], int)
+    M = len(kinds)
+    groups = [f"{k} measurements" for k in kinds] + ["priors"]
+
+    def solve(scales, previous):
+        b = block
+        if np.any(scales[:M] != 1.0):
+            o = block.observations
+            b = dataclasses.replace(block, observations=dataclasses.replace(
+                o, sigma_px=o.sigma_px * np.sqrt(scales[:M][kind_of[o.image]])))
+        out = adjust_block(b, **options)
+        return (out, *out._group_stats)
+
+    state, _, comps = vce.estimate(solve, groups, mode=variance_components, report_only=[M])
+    out = state[0]
+    applied = [c.group for c in comps if c.applied]
+    contradicted = [c.group for c in comps if not c.applied and c.p_value < vce.ALPHA]
+    basis = ("a-posteriori: the sigmas of " + ", ".join(applied) + " were estimated (variance components)"
+             if applied else "a-priori: the assumed sigmas")
+    if contradicted:
+        basis += "; the data contradict the assumed sigmas of " + ", ".join(contradicted) + " (not reweighted)"
+    warn = list(out.warnings)
+    if not np.any(block.points.role == "gcp"):
+        warn.append("weak datum: no ground control; the absolute position of the block rests on the image "
+                    "parameters' a-priori sigmas alone")
+    for c in comps:
+        if np.isfinite(c.p_value) and c.p_value < vce.ALPHA:
+            how = ("the covariances use the estimated sigmas" if c.applied else
+                   "the covariances use the assumed sigmas (re-run with variance_components='test' to "
+                   "reweight)" if c.group != "priors" else "priors are reported, not reweighted")
+            warn.append(f"{c.group}: variance factor {c.factor:.3g} +- {c.sd:.2g} (sigmas {c.sigma_scale:.3g} x the "
+                        f"assumed; p = {c.p_value:.2g}): {how}")
+    if np.isfinite(out.chi2_p_value) and out.chi2_p_value < vce.ALPHA and not applied:
+        warn.append(f"a-posteriori variance factor {out.variance_factor:.3g} (dof {out.dof}, p = "
+                    f"{out.chi2_p_value:.2g}) is far from 1: the assumed sigmas do not fit the residuals")
+    return dataclasses.replace(out, variance_components=comps, covariance_basis=basis, warnings=tuple(warn))
+
+
+def adjust_block(
     block: Block,
     *,
     robust: str | None = "huber",
@@ -2049,7 +2139,8 @@ def triangulate(
     numba_threads: int | None = 1,
     blas_threads: int | None = 1,
 ) -> TriangulationResult:
-    """Adjust a multi-sensor block with blunder detection.
+    """Adjust a multi-sensor block with blunder detection (one adjustment; `triangulate` adds the
+    variance components and may re-run it with estimated sigmas).
 
     Parameters
     ----------
@@ -2508,6 +2599,18 @@ def _result(prob, block, values, active, priors, cam_priors, res, Rb, act, tests
     prior_err = prob.prior_error(values) if isinstance(values, BlockState) else priors.error(values)
     vtpv = float(np.sum((all_res[used] / prob.sigma[used, None]) ** 2)) + 2.0 * prior_err
     vf = vtpv / dof if dof > 0 else float("nan")
+    # --- per group (each image's measurements; all priors) the whitened squared residuals, the
+    # redundancy (sum of the used observations' redundancy numbers; the priors' is the rest of dof)
+    # and the rows, for the variance components (`estimation.variance_components`)
+    kinds = sorted({im.sensor for im in block.images})
+    kind_of = np.array([kinds.index(im.sensor) for im in block.images], int)
+    G = len(kinds)
+    img_u = kind_of[block.observations.image[used]]
+    wss_u = np.sum((all_res[used] / prob.sigma[used, None]) ** 2, axis=1)
+    r_img = np.bincount(img_u, red[used], G)
+    group_stats = (np.append(np.bincount(img_u, wss_u, G), 2.0 * prior_err),
+                   np.append(r_img, max(dof - r_img.sum(), 0.0)),
+                   np.append(2 * np.bincount(img_u, minlength=G), prob.n_prior_rows()))
     # --- check points
     chk = np.flatnonzero((block.points.role == "check") & ok)
     check, nees_j, nees_dof, nees_p = None, float("nan"), 0, float("nan")
@@ -2594,6 +2697,6 @@ def _result(prob, block, values, active, priors, cam_priors, res, Rb, act, tests
         rounds=int(rounds), clean=bool(clean), check=check, check_nees_joint=nees_j, check_nees_dof=nees_dof,
         check_nees_p_value=nees_p, rejected=tuple(rejected), dropped=tuple(dropped), message=msg,
         prior_dominated=tuple(weak), unlocatable_points=unloc_ids, unverifiable_points=unverifiable_ids,
-        points_reliability=reliability,
+        points_reliability=reliability, _group_stats=group_stats,
         keys=_keys(prob), values=values.to_values() if isinstance(values, BlockState) else values,
         _marginals=marg, _tangent_to_eo=T)

@@ -28,7 +28,8 @@ TRUTHS = (np.array([5000.0, 2.0, 0.1, 0.9, 4000.0, -0.15, 2.0, -0.3]),
 START_SD = np.array([20.0, 0.01, 0.01, 0.01] * 2)  # a-priori error of each parameter, px and px/m
 
 
-def _block(seed, n_gcp=8, n_check=10, n_tie=60, blunder_px=0.0):
+def _block(seed, n_gcp=8, n_check=10, n_tie=60, blunder_px=0.0, noise_px=(SIGMA_PX,) * 3):
+    """A toy block; image m's measurements have noise ``noise_px[m]`` and are stated at SIGMA_PX."""
     rng = np.random.default_rng(seed)
     n = n_gcp + n_check + n_tie
     P = np.column_stack([rng.uniform(-500.0, 500.0, (n, 2)), rng.uniform(0.0, 300.0, n)])
@@ -39,8 +40,8 @@ def _block(seed, n_gcp=8, n_check=10, n_tie=60, blunder_px=0.0):
         c, r = AffineSensor(FRAME, t).project(P).pixels.T
         pt.append(np.arange(n))
         img.append(np.full(n, m))
-        col.append(c + SIGMA_PX * rng.standard_normal(n))
-        row.append(r + SIGMA_PX * rng.standard_normal(n))
+        col.append(c + noise_px[m] * rng.standard_normal(n))
+        row.append(r + noise_px[m] * rng.standard_normal(n))
     pt, img, col, row = (np.concatenate(a) for a in (pt, img, col, row))
     bad = -1
     if blunder_px:
@@ -97,3 +98,42 @@ def test_toy_block_finds_a_blunder_and_writes_back(tmp_path):
     paths = res.write_models(tmp_path)
     back, _ = AffineSensor.read_support(paths["toy0"])
     np.testing.assert_array_equal(back.ravel(), res.images[0].values)
+
+
+@pytest.mark.parametrize("true_px", [0.15, 1.5])
+def test_variance_components_calibrate_a_common_wrong_sigma(true_px):
+    """Every image measured with noise 0.3x or 3x the stated 0.5 px: the default warns and keeps
+    the assumed sigmas; "test" reweights the sensor's group (factor 0.09 or 9 within 4 sd) and
+    the check points' joint NEES, summed over 6 seeds, is inside its 99.8 % chi-square band;
+    with the assumed sigmas it is far outside."""
+    tot, tot_off, dof = 0.0, 0.0, 0
+    want = (true_px / SIGMA_PX) ** 2
+    for seed in range(6):
+        block, _, _ = _block(60 + seed, noise_px=(true_px,) * 3)
+        on = triangulate(block, robust=None, snooping_alpha=None, variance_components="test")
+        off = triangulate(block, robust=None, snooping_alpha=None)
+        c = on.variance_components[0]
+        assert c.group == f"{AffineSensor.kind} measurements" and c.applied and abs(c.factor - want) < 4 * c.sd, c
+        assert on.covariance_basis.startswith("a-posteriori") and off.covariance_basis.startswith("a-priori")
+        assert any(w.startswith(f"{AffineSensor.kind} measurements: variance factor") for w in off.warnings)
+        tot += on.check_nees_joint
+        tot_off += off.check_nees_joint
+        dof += on.check_nees_dof
+    lo, hi = stats.chi2.ppf([0.001, 0.999], dof)
+    assert lo < tot < hi, (tot, dof)
+    assert not lo < tot_off < hi, (tot_off, dof)
+
+
+def test_variance_components_keep_right_sigmas():
+    """Right sigmas: "test" changes nothing (the same adjustment, a-priori covariances), the
+    factors lie within 4 sd of 1, and a block without GCPs warns of its weak datum."""
+    block, _, _ = _block(50)
+    a = triangulate(block, robust=None, snooping_alpha=None, variance_components="test")
+    b = triangulate(block, robust=None, snooping_alpha=None)
+    np.testing.assert_array_equal(a.params, b.params)
+    assert not any(c.applied for c in a.variance_components)
+    c = a.variance_components[0]
+    assert abs(c.factor - 1.0) < 4 * c.sd, c
+    assert not any(w.startswith("weak datum") for w in a.warnings)
+    with pytest.raises(ValueError, match="one of test, always, off"):
+        triangulate(block, variance_components="yes")

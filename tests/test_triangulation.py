@@ -915,3 +915,34 @@ def test_point_effects_match_a_readjustment():
                                                                                   o.sigma_px)), **kw)
         fd = (moved.points_enu_m[p] - base.points_enu_m[p]) / (h / s)
         np.testing.assert_allclose(B[:, c], fd, rtol=2e-3, atol=1e-6)
+
+
+def test_triangulate_command_line_warns_and_reports_variance_components(tmp_path, capsys):
+    """A block file without `sigma_px` (1 px implied; the scene's noise is less): the CLI warns
+    of the implicit sigma and of the variance factor the data give, in stderr, report.json and
+    report.html; with --variance-components test the sigma is estimated and the covariances
+    are a-posteriori, the factor matching the one the library estimates from the same block."""
+    import json as _json
+
+    from estimation.cli import main
+
+    sc = make_scene(3, n_tie=60, n_gcp=6, n_check=6, blunder_rate=0.0)
+    write_block(sc.block, tmp_path / "block.json")
+    d = _json.loads((tmp_path / "block.json").read_text())
+    for o in d["observations"]:
+        o.pop("sigma_px")
+    (tmp_path / "b.json").write_text(_json.dumps(d))
+    assert main(["triangulate", str(tmp_path / "b.json"), "--out", str(tmp_path / "o")]) == 0
+    err = capsys.readouterr().err
+    rep = _json.loads((tmp_path / "o" / "report.json").read_text())
+    assert "1 px assumed" in err and any("1 px assumed" in w for w in rep["warnings"])
+    assert any("measurements: variance factor" in w for w in rep["warnings"])
+    assert rep["covariance_basis"].startswith("a-priori")
+    assert "Warnings" in (tmp_path / "o" / "report.html").read_text()
+    sigma = float(np.unique(sc.block.observations.sigma_px)[0])
+    vc = rep["variance_components"][0]
+    assert abs(vc["variance_factor"] - sigma**2) < 4 * vc["sd"], (vc, sigma)
+    assert main(["triangulate", str(tmp_path / "b.json"), "--out", str(tmp_path / "t"),
+                 "--variance-components", "test"]) == 0
+    rep = _json.loads((tmp_path / "t" / "report.json").read_text())
+    assert rep["covariance_basis"].startswith("a-posteriori") and rep["variance_components"][0]["applied"]

@@ -111,11 +111,43 @@ class BlockPoints:
             raise ValueError(f"`role` must be {n} of 'gcp', 'check', 'tie'; got {sorted(set(map(str, bad)))}")
         object.__setattr__(self, "role", role)
         C = np.broadcast_to(np.asarray(self.cov_enu_m2, float), (n, 3, 3)).copy()
+        problem = point_covariance_problem(self.ids, role, C)
+        if problem:
+            raise ValueError(problem[1])
         object.__setattr__(self, "cov_enu_m2", C)
         known = role != "tie"
         for name in ("lon_deg", "lat_deg", "h_m"):
             if not np.all(np.isfinite(getattr(self, name)[known])):
                 raise ValueError(f"`{name}` must be finite for GCPs and check points")
+
+
+def point_covariance_problem(ids, role, C):
+    """The first point whose ENU covariance (m^2) cannot be used, as (index, message), or None.
+
+    Unusable: not finite, not symmetric, not positive semi-definite, or (a GCP) singular but
+    not all zero (all zero means exact)."""
+    C = np.asarray(C, float)
+
+    def bad(i, why):
+        return int(i), f"point {ids[i]!r} ({role[i]}): `cov_enu_m2` {why}: {np.round(C[i], 6).tolist()} m^2"
+
+    nonfinite = np.flatnonzero(~np.isfinite(C).all(axis=(1, 2)))
+    if nonfinite.size:
+        return bad(nonfinite[0], "is not finite")
+    scale = np.maximum(np.abs(C).max(axis=(1, 2)), np.finfo(float).tiny)
+    asym = np.flatnonzero(np.abs(C - np.swapaxes(C, 1, 2)).max(axis=(1, 2)) > 1e-9 * scale)
+    if asym.size:
+        return bad(asym[0], "is not symmetric")
+    ev = np.linalg.eigvalsh(0.5 * (C + np.swapaxes(C, 1, 2)))
+    neg = np.flatnonzero(ev[:, 0] < -1e-12 * scale)
+    if neg.size:
+        return bad(neg[0], f"is not positive semi-definite (eigenvalues {np.round(ev[neg[0]], 6).tolist()} m^2)")
+    zero = np.all(C == 0, axis=(1, 2))
+    sing = np.flatnonzero((np.asarray(role) == "gcp") & ~zero & (ev[:, 0] <= 1e-12 * scale))
+    if sing.size:
+        return bad(sing[0], f"is singular (eigenvalues {np.round(ev[sing[0]], 6).tolist()} m^2): a GCP is "
+                            "either exact (all zero) or has a positive-definite covariance")
+    return None
 
 
 @dataclass(frozen=True)
@@ -146,9 +178,13 @@ class BlockObservations:
             raise ValueError("`col` and `row` must be finite")
         if not np.all(self.sigma_px > 0):
             raise ValueError("`sigma_px` must be > 0")
-        pairs = set(zip(self.point.tolist(), self.image.tolist()))
-        if len(pairs) != k[0]:
-            raise ValueError("a point is measured twice in one image")
+        if k[0] > 1:
+            order = np.lexsort((self.image, self.point))
+            dup = np.flatnonzero((np.diff(self.point[order]) == 0) & (np.diff(self.image[order]) == 0))
+            if dup.size:
+                a, b = sorted(order[dup[0]:dup[0] + 2])
+                raise ValueError(f"point {self.point[a]} is measured twice in image {self.image[a]} "
+                                 f"(observations {a} and {b})")
 
     def subset(self, mask) -> "BlockObservations":
         m = np.asarray(mask, bool)

@@ -132,7 +132,7 @@ from ._block_kernels import accumulate_rays
 from .block_schur import ImageRows, ReducedSystem, inv_sym3, ray_pairs
 from .block_state import BlockDelta, BlockLayout, BlockState
 from .degeneracy import RankDeficiencyError, prior_dominated_directions, undetermined_directions
-from .refinement import BlockObservations, BlockPoints, CheckPointStats
+from .refinement import BlockObservations, BlockPoints, CheckPointStats, point_covariance_problem
 
 __all__ = [
     "SENSORS",
@@ -686,7 +686,11 @@ def read_block(path) -> Block:
         egm96.append(datum_of(e, block_datum, w) == "egm96" and "lon_deg" in e)
         C = np.zeros((3, 3))
         if "cov_enu_m2" in e:
-            C = np.array(e["cov_enu_m2"], dtype=float)
+            try:
+                C = np.array(e["cov_enu_m2"], dtype=float)
+            except (TypeError, ValueError):
+                raise ValueError(f"{w}: `cov_enu_m2` must be a 3 x 3 array of numbers (m^2), "
+                                 f"got {e['cov_enu_m2']!r}") from None
             if C.shape != (3, 3):
                 raise ValueError(f"{w}: `cov_enu_m2` must be 3 x 3, got shape {C.shape}")
         elif "sigmas_enu_m" in e:
@@ -695,8 +699,15 @@ def read_block(path) -> Block:
                 raise ValueError(f"{w}: `sigmas_enu_m` must be 3 positive metres, got {e['sigmas_enu_m']!r}")
             C = np.diag(s**2)
         cov.append(C)
-    if len(set(ids)) != len(ids):
-        raise ValueError(f"{where}: point ids must be unique")
+    first = {}
+    for n, pid in enumerate(ids):
+        if pid in first:
+            raise ValueError(f"{where}: points[{n}]: id {pid!r} is given twice (also points[{first[pid]}])")
+        first[pid] = n
+    cov = np.array(cov).reshape(-1, 3, 3)
+    problem = point_covariance_problem(ids, role, cov)
+    if problem:
+        raise ValueError(f"{where}: points[{problem[0]}]: {problem[1]}")
     ll = np.array(ll, dtype=float).reshape(-1, 3)
     sel = np.array(egm96, dtype=bool)
     if sel.any():
@@ -704,11 +715,10 @@ def read_block(path) -> Block:
             ll[sel, 2] = to_ellipsoidal(ll[sel, 0], ll[sel, 1], ll[sel, 2], "egm96")
         except ValueError as exc:
             raise ValueError(f"{where}: points with egm96 heights: {exc}") from None
-    points = BlockPoints(tuple(ids), ll[:, 0], ll[:, 1], ll[:, 2], np.array(role, dtype=object),
-                         np.array(cov).reshape(-1, 3, 3))
+    points = BlockPoints(tuple(ids), ll[:, 0], ll[:, 1], ll[:, 2], np.array(role, dtype=object), cov)
     pidx = {k: i for i, k in enumerate(ids)}
     iidx = {im.id: i for i, im in enumerate(images)}
-    rows = []
+    rows, seen = [], {}
     for n, e in enumerate(_need(d, "observations", where)):
         w = f"{where}: observations[{n}]"
         pt, im = _need(e, "point", w), _need(e, "image", w)
@@ -716,9 +726,15 @@ def read_block(path) -> Block:
             raise ValueError(f"{w}: `point` {pt!r} is not among the points")
         if im not in iidx:
             raise ValueError(f"{w}: `image` {im!r} is not among the images")
+        if (pt, im) in seen:
+            raise ValueError(f"{w}: point {pt!r} is measured twice in image {im!r} "
+                             f"(also observations[{seen[pt, im]}])")
+        seen[pt, im] = n
+        sig = _finite_float(e.get("sigma_px", 1.0), f"{w}: `sigma_px`")
+        if not sig > 0:
+            raise ValueError(f"{w}: `sigma_px` must be > 0 pixels, got {e.get('sigma_px')!r}")
         rows.append((pidx[pt], iidx[im], _finite_float(_need(e, "col_px", w), f"{w}: `col_px`"),
-                     _finite_float(_need(e, "row_px", w), f"{w}: `row_px`"),
-                     _finite_float(e.get("sigma_px", 1.0), f"{w}: `sigma_px`")))
+                     _finite_float(_need(e, "row_px", w), f"{w}: `row_px`"), sig))
     cols = list(zip(*rows)) if rows else [[], [], [], [], []]
     obs = BlockObservations(np.array(cols[0], int), np.array(cols[1], int), np.array(cols[2], float),
                             np.array(cols[3], float), np.array(cols[4], float))

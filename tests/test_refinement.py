@@ -181,3 +181,20 @@ def test_non_foldable_correction_is_refitted_and_its_error_reported():
     c1, r1 = refit.project(lon, lat, h)
     c2, r2 = compensated_project(m, p, "shift-drift", lon, lat, h)
     assert np.max(np.hypot(c1 - c2, r1 - r2)) < 5e-3
+
+
+def test_bad_block_input_names_the_point_and_image():
+    """A GCP covariance that is singular or indefinite, and a point measured twice in one image,
+    are refused with the point's id (and the observations' indices), not a Cholesky traceback."""
+    C = np.zeros((3, 3, 3))
+    C[1] = np.diag([0.04, 0.04, 0.0])  # horizontal control only: singular, not exact
+    with pytest.raises(ValueError, match=r"point 'G2' \(gcp\): `cov_enu_m2` is singular"):
+        BlockPoints(("G1", "G2", "C1"), [0, 0, 0], [0, 0, 0], [0, 0, 0], ["gcp", "gcp", "check"], C)
+    C[1] = np.diag([0.04, 0.04, 0.09])
+    C[2] = [[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]]  # eigenvalues -1, 1, 3
+    with pytest.raises(ValueError, match=r"point 'C1' \(check\): .* not positive semi-definite .*-1\.0"):
+        BlockPoints(("G1", "G2", "C1"), [0, 0, 0], [0, 0, 0], [0, 0, 0], ["gcp", "gcp", "check"], C)
+    C[2] = np.eye(3)
+    BlockPoints(("G1", "G2", "C1"), [0, 0, 0], [0, 0, 0], [0, 0, 0], ["gcp", "gcp", "check"], C)
+    with pytest.raises(ValueError, match=r"point 2 is measured twice in image 1 \(observations 1 and 3\)"):
+        BlockObservations([0, 2, 1, 2], [1, 1, 1, 1], [1.0, 2, 3, 4], [1.0, 2, 3, 4], 0.5)

@@ -663,6 +663,21 @@ def test_block_file_errors(tmp_path):
     bad(lambda x: x["images"][0].update(sensor="sar"), "`sensor`")
     bad(lambda x: x["points"][0].update(cov_enu_m2=[[1, 0], [0, 1]]), "`cov_enu_m2`")
     bad(lambda x: x.update(frame={"lon_deg": 0.0, "lat_deg": 0.0, "h_m": 0.0}), "frame")
+    # the errors name the entry, the point and the image
+    g = next(i for i, p in enumerate(d["points"]) if p["role"] == "gcp")
+    gid = d["points"][g]["id"]
+    bad(lambda x: x["points"][g].update(cov_enu_m2=[[1, 0, 0], [0, 1, 0], [0, 0, 0]]),
+        rf"points\[{g}\]: point '{gid}' \(gcp\): `cov_enu_m2` is singular")
+    bad(lambda x: x["points"][g].update(cov_enu_m2=[[1, 2, 0], [2, 1, 0], [0, 0, 1]]),
+        rf"points\[{g}\]: point '{gid}' \(gcp\): `cov_enu_m2` is not positive semi-definite")
+    bad(lambda x: x["points"][g].update(cov_enu_m2=[[1, 0.5, 0], [0, 1, 0], [0, 0, 1]]), "is not symmetric")
+    bad(lambda x: x["points"][g].update(cov_enu_m2=[[1, 0, 0], [0, "a", 0], [0, 0, 1]]), "array of numbers")
+    bad(lambda x: x["points"][1].update(id=x["points"][0]["id"]), r"points\[1\]: id .* given twice .*points\[0\]")
+    o0 = d["observations"][0]
+    bad(lambda x: x["observations"].append(dict(o0)),
+        rf"observations\[{len(d['observations'])}\]: point '{o0['point']}' is measured twice in image "
+        rf"'{o0['image']}' \(also observations\[0\]\)")
+    bad(lambda x: x["observations"][0].update(sigma_px=0.0), r"observations\[0\]: `sigma_px` must be > 0")
     (tmp_path / "y.json").write_text("{not json")
     with pytest.raises(ValueError, match="not JSON"):
         read_block(tmp_path / "y.json")

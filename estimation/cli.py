@@ -710,7 +710,10 @@ def _cmd_triangulate(args) -> int:
         raise CLIError(str(exc)) from exc
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    models = r.write_models(out / "models", rpc=args.write_rpc)
+    written = r.write_models(out / "models", rpc=args.write_rpc, details=True)
+    models = {k: (v["files"] if args.write_rpc else v["files"][0]) for k, v in written.items()}
+    refined = [{"image": im.id, "sensor": im.sensor, **written[im.id],
+                "files": [str(x) for x in written[im.id]["files"]]} for im in block.images if im.id in written]
     obs = block.observations
     used = r.observations.status == "used"
     image_ids = [im.id for im in r.images]
@@ -725,6 +728,7 @@ def _cmd_triangulate(args) -> int:
         warnings.insert(0, "image measurement sigma not given for every observation (no `sigma_px`): 1 px assumed "
                            "where missing (see the variance components)")
     sections = [_warnings_section(warnings), _variance_section(r), _parameter_section(r), _prior_dominated_section(r),
+                _models_section(refined),
                 {"title": "Heights", "note": f"Input point heights: {_block_datum(args.block)} (converted on reading). "
                  "Every height written (points.csv h_m, the adjusted models) is in metres above the WGS84 "
                  "ellipsoid."}]
@@ -737,6 +741,7 @@ def _cmd_triangulate(args) -> int:
         extra={"parameters": params, "sections": [x for x in sections if x],
                "models_written": {k: (str(v) if not isinstance(v, list) else [str(x) for x in v])
                                   for k, v in models.items()},
+               "refined_models": refined,
                "iterations": r.iterations, "rounds": r.rounds,
                "converged": r.converged, "residual_rms_px": r.residual_rms_px,
                "check_nees_joint": r.check_nees_joint, "check_nees_dof": r.check_nees_dof, "message": r.message,
@@ -811,6 +816,24 @@ def _parameter_section(r) -> dict:
     return {"title": "Adjusted parameters (correction = adjusted - a priori)",
             "note": "Sigmas are a-priori covariances propagated to the solution (not scaled by the variance "
                     "factor).", "columns": ["image", "sensor", "parameter", "unit", "correction", "sd", "prior_sd"],
+            "rows": rows}
+
+
+def _models_section(refined) -> dict | None:
+    """How each adjusted model was written: folded exactly, re-fitted (with its error) or rigorous."""
+    if not refined:
+        return None
+    def px(v):
+        return "" if v is None else f"{v:.3g}"
+    rows = [{"image": e["image"], "sensor": e["sensor"], "written as": e["how"],
+             "re-fit RMS (px)": px(e["refit_rms_px"]) if e["how"] == "re-fitted RPC" else "",
+             "regenerated RPC RMS (px)": px(e["regenerated_rpc_rms_px"]),
+             "files": ", ".join(Path(f).name for f in e["files"])} for e in refined]
+    return {"title": "Adjusted models written",
+            "note": "An RPC correction is folded into the coefficients exactly where its form allows, else a "
+                    "cubic is re-fitted to the compensated model (RMS on a check grid between the fit's "
+                    "nodes); a regenerated RPC of a rigorous model (--write-rpc) carries its own fit RMS.",
+            "columns": ["image", "sensor", "written as", "re-fit RMS (px)", "regenerated RPC RMS (px)", "files"],
             "rows": rows}
 
 

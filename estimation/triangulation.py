@@ -1963,14 +1963,18 @@ class TriangulationResult:
                 out[offs[a]:offs[a + 1], offs[b]:offs[b + 1]] = Ta @ jm.at(ka, kb) @ Tb.T
         return [n for b in blocks for n in b[2]], out
 
-    def write_models(self, directory, *, rpc: bool = False, h_range_m=None) -> dict:
+    def write_models(self, directory, *, rpc: bool = False, h_range_m=None, details: bool = False) -> dict:
         """Write the adjusted models in their support formats: ``<id><suffix>`` (the sensor's
         ``support_suffix``: ``_rpc.txt``, ``.camera.json`` with the frame, ``.ephemeris.json``,
         ``.orbit.json``); an RPC compensation that does not fold exactly is written as its re-fitted
         RPC. ``rpc=True`` also writes ``<id>_rpc.txt`` for every rigorous image: an RPC regenerated
         from the adjusted model (`estimation.fitting.regenerate_rpc`, over ``h_range_m``, default
         the adjusted points' heights +- 100 m). Returns {image id: path} (with ``rpc``, {image id:
-        [paths]}); images without a model are skipped."""
+        [paths]}); images without a model are skipped. With ``details``, {image id: dict} with
+        ``files`` (list of Path), ``how`` ("adjusted model", "correction folded exactly",
+        "re-fitted RPC"), ``refit_rms_px`` (check-grid RMS of a re-fitted RPC against the
+        compensated model, pixels; 0 exact) and ``regenerated_rpc_rms_px`` (check-grid RMS of the
+        regenerated RPC against the adjusted rigorous model, pixels; None without ``rpc``)."""
         from factors.rpc_formats import write_rpc_txt
 
         from .fitting import regenerate_rpc
@@ -1993,12 +1997,19 @@ class TriangulationResult:
                 p = d / f"{im.id}_rpc.txt"
                 write_rpc_txt(im.model, p)
                 paths.append(p)
+            regen_rms = None
             if rpc and sn is not None and sn.model is not None and not str(paths[0]).endswith("_rpc.txt"):
-                model, _ = regenerate_rpc(sn, h_range_m=getattr(sn, "height_range_m", None) or h_range_m)
+                model, regen_rms = regenerate_rpc(sn, h_range_m=getattr(sn, "height_range_m", None) or h_range_m)
                 p = d / f"{im.id}_rpc.txt"
                 write_rpc_txt(model, p)
                 paths.append(p)
-            out[im.id] = paths if rpc else paths[0]
+            if details:
+                how = ("adjusted model" if im.sensor != "rpc" else
+                       "correction folded exactly" if im.refit_rms_px == 0 else "re-fitted RPC")
+                out[im.id] = {"files": paths, "how": how, "refit_rms_px": float(im.refit_rms_px),
+                              "regenerated_rpc_rms_px": None if regen_rms is None else float(regen_rms)}
+            else:
+                out[im.id] = paths if rpc else paths[0]
         return out
 
 

@@ -275,6 +275,8 @@ def test_block_file_and_command_line_with_ephemeris_and_orbit(scene, tmp_path, c
     weak = next(s for s in rep["sections"] if s["title"].startswith("Combinations"))
     assert any(r["image"] in ("wv1_a", "wv1_b", "spot") for r in weak["rows"])
     models = rep["models_written"]
+    how = {e["image"]: e for e in rep["refined_models"]}
+    assert set(how) == set(models)
     for im, sn in zip(scene.block.images, scene.block.sensors):
         written = models[im.id] if isinstance(models[im.id], list) else [models[im.id]]
         adj, _ = read_sensor(im.sensor, written[0], frame=scene.block.frame, **im.options())
@@ -283,7 +285,9 @@ def test_block_file_and_command_line_with_ephemeris_and_orbit(scene, tmp_path, c
             P = scene.truth_enu[:50]
             np.testing.assert_allclose(adj.project(P).pixels, sn.with_params(values).project(P).pixels,
                                        rtol=0, atol=FOLD_ATOL_PX)
+            assert how[im.id]["how"] == "correction folded exactly" and how[im.id]["refit_rms_px"] == 0
             continue
+        assert how[im.id]["how"] == "adjusted model"
         np.testing.assert_array_equal(adj.params, values)
         if im.sensor in ("ephemeris", "orbit", "frame"):
             assert written[1].endswith("_rpc.txt")
@@ -296,6 +300,9 @@ def test_block_file_and_command_line_with_ephemeris_and_orbit(scene, tmp_path, c
             assert ok.sum() >= 10, im.id
             c, r = rpc.project(lon[ok], lat[ok], h[ok])
             e = np.hypot(c - pr.col[ok], r - pr.row[ok])
+            # the reported fit RMS (its own check grid) agrees with the error at independent points
+            reported = how[im.id]["regenerated_rpc_rms_px"]
+            assert 0.3 * reported < np.sqrt(np.mean(e**2)) < 3 * reported + 1e-9, (im.id, reported)
             if im.sensor == "ephemeris":
                 # the real WorldView-1 attitude has kinks a cubic cannot follow: the vendor's own cubic
                 # RPC reproduces this ephemeris model to 0.09 px RMS (0.12 px max) over its image

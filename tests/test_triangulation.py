@@ -27,6 +27,7 @@ from estimation.fitting import fit_rpc
 from estimation.refinement import BlockObservations, BlockPoints
 from estimation.triangulation import (
     Block,
+    adjust_block,
     BlockImage,
     IOGroup,
     build_graph,
@@ -961,3 +962,46 @@ def test_triangulate_command_line_warns_and_reports_variance_components(tmp_path
                  "--variance-components", "test"]) == 0
     rep = _json.loads((tmp_path / "t" / "report.json").read_text())
     assert rep["covariance_basis"].startswith("a-posteriori") and rep["variance_components"][0]["applied"]
+
+
+def test_triangulate_command_line_reports_how_each_model_was_written(tmp_path):
+    """RPC images adjusted with an affine correction (cross terms, separate denominators) cannot be
+    folded exactly: report.json says they were re-fitted and gives the re-fit RMS, which bounds
+    the written RPC's error against the compensated model at the adjusted points; the
+    rigorous images are written as adjusted models."""
+    from estimation.cli import main
+    from factors import compensated_project
+
+    sc = make_scene(4, n_tie=60, n_gcp=6, n_check=4)
+    write_block(sc.block, tmp_path / "block.json")
+    d = json.loads((tmp_path / "block.json").read_text())
+    for im in d["images"]:
+        if im["sensor"] == "rpc":
+            im["form"] = "affine"
+            im.pop("prior_sigmas", None)
+    (tmp_path / "b.json").write_text(json.dumps(d))
+    out = tmp_path / "o"
+    assert main(["triangulate", str(tmp_path / "b.json"), "--out", str(out), "--robust", "none",
+                 "--no-snooping"]) == 0
+    rep = json.loads((out / "report.json").read_text())
+    how = {e["image"]: e for e in rep["refined_models"]}
+    block = read_block(tmp_path / "b.json")
+    lib = adjust_block(block, robust=None, snooping_alpha=None)
+    P = lib.points_enu_m[np.isfinite(lib.points_enu_m).all(axis=1)]
+    lon, lat, h = block.frame.enu2geodetic(P)
+    n_rpc = 0
+    for m, im in enumerate(lib.images):
+        e = how[im.id]
+        if im.sensor != "rpc":
+            assert e["how"] == "adjusted model" and e["refit_rms_px"] == 0
+            continue
+        n_rpc += 1
+        assert e["how"] == "re-fitted RPC" and e["refit_rms_px"] > 0
+        assert "re-fitted RPC" in (out / "report.md").read_text()
+        back = read_rpc(e["files"][0])
+        c0, r0 = compensated_project(block.images[m].model, im.values, "affine", lon, lat, h)
+        c1, r1 = back.project(lon, lat, h)
+        rms = np.sqrt(np.mean((c1 - c0) ** 2 + (r1 - r0) ** 2))
+        # the re-fit here is at rounding level (1e-10 px): the bound is the reported RMS or 1e-6 px
+        assert rms < 10 * e["refit_rms_px"] + 1e-6, (rms, e["refit_rms_px"])
+    assert n_rpc >= 1

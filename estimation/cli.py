@@ -721,6 +721,10 @@ def _cmd_triangulate(args) -> int:
                      row_px=float(x.row_px), residual_px=[float(v) for v in x.residual_px],
                      statistic=float(x.statistic), p_value=float(x.p_value), round=int(x.round), stage=x.stage,
                      located=bool(x.located)) for x in r.rejected]
+    dropped = [dict(index=int(k), point=block.points.ids[obs.point[k]], image=image_ids[obs.image[k]],
+                    col_px=float(obs.col[k]), row_px=float(obs.row[k]),
+                    reason="its point was left with fewer than two rays after rejections: not estimated")
+               for k in sorted(r.dropped)]
     params = [{"image": im.id, **{n: {"value": float(v), "sd": float(sd)}
                                    for n, v, sd in zip(im.param_names, im.values, im.sigmas)}} for im in r.images]
     warnings = list(r.warnings)
@@ -741,7 +745,7 @@ def _cmd_triangulate(args) -> int:
         extra={"parameters": params, "sections": [x for x in sections if x],
                "models_written": {k: (str(v) if not isinstance(v, list) else [str(x) for x in v])
                                   for k, v in models.items()},
-               "refined_models": refined,
+               "refined_models": refined, "dropped_observations": dropped,
                "iterations": r.iterations, "rounds": r.rounds,
                "converged": r.converged, "residual_rms_px": r.residual_rms_px,
                "check_nees_joint": r.check_nees_joint, "check_nees_dof": r.check_nees_dof, "message": r.message,

@@ -821,6 +821,11 @@ def test_triangulate_command_line_end_to_end(tmp_path):
     import csv as _csv
 
     lib = triangulate(sc.block)
+    # dropped observations: their index in the block file with its point and image ids
+    assert [e["index"] for e in rep["dropped_observations"]] == sorted(lib.dropped)
+    blockfile = _json.loads((tmp_path / "block.json").read_text())["observations"]
+    for e in rep["dropped_observations"] + rep["rejected_observations"]:
+        assert (blockfile[e["index"]]["point"], blockfile[e["index"]]["image"]) == (e["point"], e["image"])
     rows = list(_csv.DictReader(open(out / "points.csv")))
     assert [r["id"] for r in rows] == list(lib.point_ids)
     for r, C, pid in zip(rows, lib.points_cov_enu_m2, lib.point_ids):

@@ -614,14 +614,57 @@ def _cmd_refine(args) -> int:
             joint_nees_dof=t.joint_nees_dof, joint_nees_p_value=None if t.joint_nees_dof == 0 else t.joint_nees_p_value)
     report["warnings"] = warnings
     (out / "report.json").write_text(json.dumps(report, indent=1, default=float))
+    paths = _refine_html(report, r, check, args, out)
     for w in warnings:
         print(f"sensorgraph: warning: {w}", file=sys.stderr)
     b, a = report.get("gcp_rms_px_before"), report.get("gcp_rms_px_after")
     if b is not None:
-        print(f"GCP residuals {b:.3f} px RMS before, {a:.3f} px after; report: {out / 'report.json'}")
+        print(f"GCP residuals {b:.3f} px RMS before, {a:.3f} px after; report: {out / 'report.json'}, "
+              f"{paths['html']}")
     else:
-        print(f"report: {out / 'report.json'}")
+        print(f"report: {out / 'report.json'}, {paths['html']}")
     return 0
+
+
+def _refine_html(report, r, check, args, out) -> dict:
+    """report.md and report.html of a refinement: warnings, GCP residuals, variance components,
+    prior tests, parameters and models written (report.json is the refinement's own)."""
+    from estimation.report import accuracy_report, write_report
+
+    files = args.rpc
+    labels = {"gcp_rms_px_before": "GCP residual RMS before (px)", "gcp_rms_px_after": "GCP residual RMS after (px)",
+              "loo_rms_px": "leave-one-out GCP RMS (px)", "gcp_rms_m_after": "GCP residual RMS after (m)",
+              "variance_factor": "variance factor (with the assumed sigmas)"}
+    summary = [{"quantity": lab, "value": f"{report[k]:.4g}"} for k, lab in labels.items() if report.get(k) is not None]
+    sections = [_warnings_section(report["warnings"]),
+                {"title": "Fit", "note": f"Method {args.method}; {report['n_gcp']} GCPs, {report['n_check']} check "
+                 f"points, {report['n_tie']} tie points.", "columns": ["quantity", "value"], "rows": summary}]
+    if getattr(r, "variance_components", None):
+        sec = _variance_section(r)
+        for row in sec["rows"]:
+            row["group"] = _image_names(row["group"], files)
+        sections.append(sec)
+    if getattr(r, "prior_conflicts", None):
+        sections.append({"title": "Corrections against their priors",
+                         "note": "chi-square test of each image's estimated correction against its prior sigma",
+                         "columns": ["group", "statistic", "dof", "p_value"],
+                         "rows": [{"group": _image_names(t.group, files), "statistic": f"{t.statistic:.3g}",
+                                   "dof": str(t.dof), "p_value": f"{t.p_value:.3g}"} for t in r.prior_conflicts]})
+    if "parameters" in report:
+        prior = {e["image"]: e for e in report.get("prior_sigmas_px") or []}
+        rows = [{"image": Path(e["image"]).name, "parameter": n, "value (px)": f"{v['value']:.4g}",
+                 "sd (px)": f"{v['sd']:.3g}",
+                 "prior sd (px)": f"{prior[e['image']][n]:.3g}" if e["image"] in prior else "free"}
+                for e in report["parameters"] for n, v in e.items() if n != "image"]
+        sections.append({"title": "Adjusted corrections", "note": f"Sigmas: {report.get('covariance_basis', '')}",
+                         "columns": ["image", "parameter", "value (px)", "sd (px)", "prior sd (px)"], "rows": rows})
+    if report.get("refined_models"):
+        sections.append({"title": "Models written", "note": "", "columns": ["image", "file", "note"],
+                         "rows": [{"image": Path(e["image"]).name, "file": Path(e.get("file") or "").name,
+                                   "note": e.get("note", "")} for e in report["refined_models"]]})
+    rep = accuracy_report(title=f"sensorgraph refine ({args.method}) of {', '.join(Path(f).name for f in files)}",
+                          check=check, extra={"sections": [x for x in sections if x]})
+    return write_report(rep, out, json_file=False)
 
 
 def _cmd_demo(args) -> int:

@@ -316,15 +316,18 @@ def _json_default(x):
     raise TypeError(f"not JSON serialisable: {type(x).__name__}")
 
 
-def write_report(rep: AccuracyReport, out_dir) -> dict:
-    """Write report.json, report.md, report.html and the figures into ``out_dir``; returns their paths."""
+def write_report(rep: AccuracyReport, out_dir, *, json_file: bool = True) -> dict:
+    """Write report.json (unless ``json_file`` is False: a caller with its own), report.md,
+    report.html and the figures into ``out_dir``; returns their paths."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {}
     for name, png in rep.figures.items():
         (out / name).write_bytes(png)
         paths[name] = str(out / name)
-    (out / "report.json").write_text(json.dumps(rep.numbers, indent=1, default=_json_default))
+    if json_file:
+        (out / "report.json").write_text(json.dumps(rep.numbers, indent=1, default=_json_default))
+        paths["json"] = str(out / "report.json")
     md = to_markdown(rep)
     (out / "report.md").write_text(md + "\n")
     body = [f"<h1>{html.escape(rep.title)}</h1>"]
@@ -350,7 +353,7 @@ def write_report(rep: AccuracyReport, out_dir) -> dict:
            "td,th{border:1px solid #ccc;padding:2px 6px;font-size:12px}</style></head><body>"
            + "\n".join(body) + "</body></html>")
     (out / "report.html").write_text(doc)
-    paths.update({"json": str(out / "report.json"), "md": str(out / "report.md"), "html": str(out / "report.html")})
+    paths.update({"md": str(out / "report.md"), "html": str(out / "report.html")})
     return paths
 
 

@@ -193,6 +193,12 @@ def test_refine_quickbird_default_priors_estimates_the_sigma(tmp_path, capsys):
     cov = np.array(rep["parameter_covariance_px2"]["matrix"])
     np.testing.assert_allclose(np.sqrt(np.diag(cov)), [rep["parameters"][0]["a0_px"]["sd"]] * 2, rtol=1e-9)
     assert rep["prior_sigmas_px"][0]["a0_px"] > 0 and rep["prior_conflicts"][0]["conflict"] is False
+    # the same warnings and the estimated sigma in the HTML and Markdown reports
+    md = (tmp_path / "def" / "report.md").read_text()
+    html = (tmp_path / "def" / "report.html").read_text()
+    for w in rep["warnings"]:
+        assert w in md and w.replace("'", "&#x27;").replace('"', "&quot;").replace("<", "&lt;") in html
+    assert "## Variance components" in md and f"{vc['variance_factor']:.3g}" in md
     capsys.readouterr()
     assert main(["refine", rpc, "--gcps", gcps, "--sigma-px", "0.1", "--out", str(tmp_path / "s")]) == 0
     rep = json.loads((tmp_path / "s" / "report.json").read_text())

@@ -790,7 +790,9 @@ def test_whitened_solve_against_lstsq():
     B[:, 4] = B[:, 3] * 1e-2 * (1.0 + 1e-6 * rng.normal(size=60))
     dx = whitened_solve(B, b)
     best = np.linalg.norm(B @ np.linalg.lstsq(B, b, rcond=None)[0] - b)
-    assert np.linalg.norm(B @ dx - b) == pytest.approx(best, rel=1e-12)
+    # rel 1e-10: evaluating the residual itself (columns of 1e-6..1e5, B @ dx cancelling) rounds at ~5e-12
+    # relative, and the two solvers' residuals differ by that with numpy 2.4's BLAS
+    assert np.linalg.norm(B @ dx - b) == pytest.approx(best, rel=1e-10)
     B[:, 4] = B[:, 3]
     with pytest.raises(np.linalg.LinAlgError):
         whitened_solve(B, b)

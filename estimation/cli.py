@@ -29,8 +29,10 @@ read, and every output height is ellipsoidal unless stated otherwise
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -39,18 +41,24 @@ import numpy as np
 __all__ = ["main"]
 
 
-class CLIError(Exception):
-    """A user-facing error: printed without a traceback, exit status 2."""
+from .cli_output import (
+    CLIError,
+    CommandFailed,
+    atomic_file,
+    atomic_path,
+    json_text,
+    output_file,
+    staged_folder,
+    text_stream,
+    unique_names,
+)
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_PIPE = 0, 1, 2, 141  # 141: the reader went away (SIGPIPE), as Unix tools
 
 
 def _read_columns(path: str, names: tuple[str, ...]) -> list[np.ndarray]:
     """Read float columns by header name from a CSV file; errors name file, line and field."""
-    p = Path(path)
-    try:
-        f = p.open(newline="")
-    except OSError as exc:
-        raise CLIError(f"{path}: cannot open: {exc.strerror}") from exc
-    with f:
+    with text_stream(path) as f:
         reader = csv.DictReader(f)
         if reader.fieldnames is None:
             raise CLIError(f"{path}: empty file, expected a header with {', '.join(names)}")
@@ -133,47 +141,63 @@ def _cmd_check(args) -> int:
 
 
 def _points(args, names):
-    if args.csv:
-        return _read_columns(args.csv, names)
+    """The input points: from --csv, or from the per-column options (equal lengths, or one value
+    for all); both at once is refused."""
+    opts = ['--' + n.replace('_', '-') for n in names]
     vals = [getattr(args, n) for n in names]
+    if args.csv:
+        given = [o for o, v in zip(opts, vals) if v is not None]
+        if given:
+            raise CLIError(f"give --csv or {', '.join(opts)}, not both (got --csv and {', '.join(given)})")
+        return _read_columns(args.csv, names)
     if any(v is None for v in vals):
-        raise CLIError(f"give --csv FILE or all of {', '.join('--' + n.replace('_', '-') for n in names)}")
-    return [np.atleast_1d(np.asarray(v, float)) for v in vals]
+        raise CLIError(f"give --csv FILE or all of {', '.join(opts)}")
+    n = max(len(v) for v in vals)
+    bad = [f"{o} has {len(v)}" for o, v in zip(opts, vals) if len(v) not in (1, n)]
+    if bad:
+        raise CLIError(f"{', '.join(opts)} must give the same number of values (or one for all): {n} points, "
+                       f"but {', '.join(bad)}")
+    return [np.broadcast_to(np.asarray(v, float), (n,)).copy() for v in vals]
 
 
+@contextlib.contextmanager
 def _out(args):
-    return open(args.out, "w", newline="") if args.out else sys.stdout
+    """Standard output, or --out written atomically (checked with `_check_out` before the work)."""
+    if not args.out:
+        yield sys.stdout
+        return
+    with atomic_file(args.out, "w", newline="") as f:
+        yield f
+
+
+def _check_out(args, *inputs, suffixes=(".csv",)):
+    if args.out:
+        output_file(args.out, inputs=[x for x in inputs if x], suffixes=suffixes)
 
 
 def _cmd_project(args) -> int:
+    _check_out(args, args.file, args.csv)
     m = _load(args.file)
     lon, lat, h = _points(args, ("lon_deg", "lat_deg", "h_m"))
     try:
         col, row = m.project(lon, lat, h)
     except ValueError as exc:
         raise CLIError(str(exc)) from exc
-    f = _out(args)
-    try:
+    with _out(args) as f:
         _write_columns(f, ("lon_deg", "lat_deg", "h_m", "col_px", "row_px"), (lon, lat, h, col, row))
-    finally:
-        if f is not sys.stdout:
-            f.close()
     return 0
 
 
 def _cmd_localize(args) -> int:
+    _check_out(args, args.file, args.csv)
     m = _load(args.file)
     col, row, h = _points(args, ("col_px", "row_px", "h_m"))
     r = m.localize(col, row, h, tol_px=args.tol_px, full_output=True)
-    f = _out(args)
-    try:
+    with _out(args) as f:
         _write_columns(
             f, ("col_px", "row_px", "h_m", "lon_deg", "lat_deg", "converged", "residual_px"),
             (col, row, h, r.lon_deg, r.lat_deg, r.converged.astype(float), r.residual_px),
         )
-    finally:
-        if f is not sys.stdout:
-            f.close()
     if not r.converged.all():
         bad = np.flatnonzero(~r.converged)
         print(f"warning: {bad.size} point(s) did not converge (rows {(bad + 1).tolist()[:10]}...)", file=sys.stderr)
@@ -184,14 +208,19 @@ def _cmd_localize(args) -> int:
 def _cmd_convert(args) -> int:
     from factors import to_gdal_metadata, write_rpb, write_rpc_txt
 
+    output_file(args.out, inputs=[args.file], suffixes=_RPC_SUFFIXES[args.to], option="OUT")
     m = _load(args.file)
-    if args.to == "txt":
-        write_rpc_txt(m, args.out)
-    elif args.to == "rpb":
-        write_rpb(m, args.out)
-    else:
-        Path(args.out).write_text(json.dumps(to_gdal_metadata(m), indent=1))
+    with atomic_path(args.out) as tmp:
+        if args.to == "txt":
+            write_rpc_txt(m, tmp)
+        elif args.to == "rpb":
+            write_rpb(m, tmp)
+        else:
+            tmp.write_text(json.dumps(to_gdal_metadata(m), indent=1))
     return 0
+
+
+_RPC_SUFFIXES = {"txt": (".txt",), "rpb": (".rpb",), "gdal-json": (".json",)}
 
 
 def _read_measurements(path: str, n_images: int):
@@ -199,13 +228,8 @@ def _read_measurements(path: str, n_images: int):
     point_id, image (0-based index into the --rpc list), col_px, row_px and an
     optional sigma_px. Returns point ids (in first-seen order) and (N, M)
     col, row, sigma arrays with NaN where a point is not seen."""
-    p = Path(path)
-    try:
-        f = p.open(newline="")
-    except OSError as exc:
-        raise CLIError(f"{path}: cannot open: {exc.strerror}") from exc
     need = ("point_id", "image", "col_px", "row_px")
-    with f:
+    with text_stream(path) as f:
         reader = csv.DictReader(f)
         if reader.fieldnames is None:
             raise CLIError(f"{path}: empty file, expected a header with {', '.join(need)}[, sigma_px]")
@@ -252,6 +276,7 @@ def _cmd_intersect(args) -> int:
     from estimation import INTERSECTION_STATUS, intersect
 
     out_datum = _datum_name(args.output_datum, "--output-datum")
+    _check_out(args, *args.rpc, args.csv, suffixes=(".csv", ".geojson", ".json"))
     models = [_load(f) for f in args.rpc]
     if len(models) < 2:
         raise CLIError("give at least two --rpc files (one per image)")
@@ -288,18 +313,15 @@ def _cmd_intersect(args) -> int:
                      (None if not np.isfinite(v[k]) else float(v[k])))) for n, v in cols.items()}
             geom = None if r.status[k] else {"type": "Point", "coordinates": [float(r.lon_deg[k]), float(r.lat_deg[k]), float(r.h_m[k])]}
             feats.append({"type": "Feature", "geometry": geom, "properties": props})
-        Path(out).write_text(json.dumps({"type": "FeatureCollection", "features": feats}, indent=1))
+        with atomic_file(out) as f:
+            f.write(json.dumps({"type": "FeatureCollection", "features": feats}, indent=1))
     else:
-        f = _out(args)
-        try:
+        with _out(args) as f:
             w = csv.writer(f, lineterminator="\n")
             w.writerow(list(cols))
             for k in range(len(ids)):
                 w.writerow([v[k] if n in ("point_id", "message") else (int(v[k]) if n in ("n_obs", "status") else repr(float(v[k])))
                             for n, v in cols.items()])
-        finally:
-            if f is not sys.stdout:
-                f.close()
     bad = int((r.status != 0).sum())
     heights = "h_m above the WGS84 ellipsoid" + ("; H_egm96_m above the EGM96 geoid" if out_datum == "egm96" else "")
     print(f"intersected {len(ids) - bad} of {len(ids)} point(s); a-posteriori variance factor "
@@ -346,10 +368,7 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
         return value.strip().lower()
 
     p = Path(path)
-    try:
-        text = p.read_text()
-    except OSError as exc:
-        raise CLIError(f"{path}: cannot read: {exc.strerror}") from exc
+    text = text_stream(path).getvalue()
     ids, ll, sig, role, meas, datums, spx = [], [], [], [], [], [], []
 
     def point_sigma(value, where):
@@ -396,7 +415,9 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
         need = ("id", "lon_deg", "lat_deg", "h_m")
         missing = [c for c in need if c not in reader.fieldnames]
         if missing:
-            raise CLIError(f"{path}: line 1: missing column(s) {', '.join(missing)}")
+            raise CLIError(f"{path}: line 1: missing column(s) {', '.join(missing)}; header is "
+                           f"{', '.join(reader.fieldnames)}")
+        _check_measurement_columns(path, reader.fieldnames, n_images)
         for rec in reader:
             ln = reader.line_num
             try:
@@ -407,11 +428,17 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
             for k in range(n_images):
                 names = [(f"col_px_{k}", f"row_px_{k}")] + ([("col_px", "row_px")] if n_images == 1 else [])
                 for cn, rn in names:
-                    if rec.get(cn) not in (None, "") and rec.get(rn) not in (None, ""):
+                    has_c, has_r = rec.get(cn) not in (None, ""), rec.get(rn) not in (None, "")
+                    if has_c != has_r:
+                        raise CLIError(f"{path}: line {ln}: point {rec['id']!r}: `{cn if has_c else rn}` is given "
+                                       f"but `{rn if has_c else cn}` is empty: give both or neither")
+                    if has_c:
                         try:
                             obs[k] = (float(rec[cn]), float(rec[rn]))
                         except ValueError:
                             raise CLIError(f"{path}: line {ln}: field `{cn}`/`{rn}`: not a number") from None
+                        if not np.isfinite(obs[k]).all():
+                            raise CLIError(f"{path}: line {ln}: field `{cn}`/`{rn}`: not finite")
             s = None
             if rec.get("sigma_e_m") not in (None, ""):
                 try:
@@ -427,9 +454,21 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
     n = len(ids)
     if n == 0:
         raise CLIError(f"{path}: no points")
-    bad = [r for r in role if r not in ("gcp", "check", "tie")]
+    first = {}
+    for i, pid in enumerate(ids):
+        if pid in first:
+            raise CLIError(f"{path}: point id {pid!r} is given twice (entries {first[pid] + 1} and {i + 1})")
+        first[pid] = i
+    bad = [(pid, r) for pid, r in zip(ids, role) if r not in ("gcp", "check", "tie")]
     if bad:
-        raise CLIError(f"{path}: role must be gcp, check or tie, got {sorted(set(bad))}")
+        raise CLIError(f"{path}: point {bad[0][0]!r}: role must be gcp, check or tie, got {bad[0][1]!r}")
+    ll_arr = np.asarray(ll, float).reshape(-1, 3)
+    for i, (lon, lat, h) in enumerate(ll_arr):
+        if not (np.isfinite([lon, lat, h]).all() and -180.0 <= lon <= 360.0 and -90.0 <= lat <= 90.0
+                and -12_000.0 <= h <= 12_000.0):
+            raise CLIError(f"{path}: point {ids[i]!r}: lon_deg {lon:g}, lat_deg {lat:g}, h_m {h:g} is not a "
+                           "place on the Earth's surface (longitude -180..360, latitude -90..90 degrees, height "
+                           "-12..12 km)")
     cov = np.zeros((n, 3, 3))
     for i, s in enumerate(sig):
         if s is not None:
@@ -461,6 +500,41 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
     return pts, obs, datums, source
 
 
+def _check_measurement_columns(path, fieldnames, n_images) -> None:
+    """Refuse measurement columns for images that were not given (``col_px_3`` with two --rpc)."""
+    import re
+
+    for name in fieldnames:
+        mo = re.fullmatch(r"(col|row)_px_(\d+)", name or "")
+        if mo and int(mo.group(2)) >= n_images:
+            raise CLIError(f"{path}: line 1: column `{name}` is for image {mo.group(2)}, but {n_images} RPC file(s) "
+                           f"were given (images 0..{n_images - 1}, in command-line order)")
+
+
+def check_ground_domain(models, pts, obs, files, *, limit: float = 1.5) -> None:
+    """Refuse ground points far outside the ground box of an RPC that measures them.
+
+    A point whose normalised longitude, latitude or height (RPC00B offsets and scales) exceeds
+    ``limit`` in an image it is measured in lies outside the region the vendor fitted the
+    polynomials to: its projection there is an extrapolation, not a measurement model.
+    """
+    for k, m in enumerate(models):
+        sel = obs.point[obs.image == k]
+        known = sel[pts.role[sel] != "tie"]
+        if not known.size:
+            continue
+        u = np.column_stack([(pts.lon_deg[known] - m.long_off) / m.long_scale,
+                             (pts.lat_deg[known] - m.lat_off) / m.lat_scale,
+                             (pts.h_m[known] - m.height_off) / m.height_scale])
+        far = np.flatnonzero(np.abs(u).max(axis=1) > limit)
+        if far.size:
+            i, j = known[far[0]], int(np.argmax(np.abs(u[far[0]])))
+            what = ("longitude", "latitude", "height")[j]
+            raise CLIError(f"point {pts.ids[i]!r} is outside the ground box of image {k} ({files[k]}): its {what} "
+                           f"is {abs(u[far[0], j]):.2f} half-widths from the box centre (limit {limit}); "
+                           f"{len(far)} point(s) like it: wrong image, coordinates or order of the RPC files")
+
+
 def _datum_name(value: str, option: str) -> str:
     """A vertical datum given on the command line, checked; errors are one line (exit 2)."""
     from factors.geoid import VERTICAL_DATUMS
@@ -483,14 +557,21 @@ def _datum_report(datums: list[str]) -> dict:
     return section
 
 
-def _write_model(model, src: str, out_dir: Path, fmt: str | None):
-    from factors import to_gdal_metadata, write_rpb, write_rpc_txt
-
+def _model_stem(src: str) -> str:
+    """An input model file's name without its RPC extension (the refined file's name base)."""
     stem = Path(src).name
     for suffix in (".XML", ".xml", ".RPB", ".rpb", ".txt", ".TXT", ".json", ".vrt"):
         if stem.endswith(suffix):
-            stem = stem[: -len(suffix)]
-            break
+            return stem[: -len(suffix)]
+    return stem
+
+
+def _write_model(model, src: str, out_dir: Path, fmt: str | None, stem: str | None = None):
+    """Write a refined RPC as ``<stem>_refined...`` in ``out_dir``, in the input's format where
+    there is a writer (``fmt`` overrides); returns (path, format)."""
+    from factors import to_gdal_metadata, write_rpb, write_rpc_txt
+
+    stem = stem or _model_stem(src)
     text = Path(src).read_bytes()[:4096].decode("latin-1")
     if fmt is None:
         if src.lower().endswith(".rpb"):
@@ -543,13 +624,24 @@ def _compensation_report(r, files) -> dict:
 
 
 def _cmd_refine(args) -> int:
-    from estimation.degeneracy import RankDeficiencyError
-    from estimation.refinement import refine_compensation, refine_ground_polynomial, refine_refit
-
     datum = _datum_name(args.vertical_datum, "--vertical-datum")
     models = [_load(f) for f in args.rpc]
     pts, obs, datums, sigma_source = read_gcps(args.gcps, len(models), datum, args.sigma_px)
-    out = Path(args.out)
+    if not (pts.role == "gcp").any():
+        raise CLIError(f"{args.gcps}: no GCPs (points with role gcp): --method {args.method} needs ground control")
+    check_ground_domain(models, pts, obs, args.rpc)
+    final = Path(args.out)
+    stems = unique_names(_model_stem(f) for f in args.rpc)
+    with staged_folder(final, overwrite=args.overwrite, inputs=[*args.rpc, args.gcps]) as out:
+        return _refine_into(args, models, pts, obs, datums, sigma_source, stems, out, final)
+
+
+def _refine_into(args, models, pts, obs, datums, sigma_source, stems, out, final) -> int:
+    """`_cmd_refine` once its inputs are read: computes, then writes into the staging folder
+    ``out`` (reports name the files in ``final``, where they are moved on success)."""
+    from estimation.degeneracy import RankDeficiencyError
+    from estimation.refinement import refine_compensation, refine_ground_polynomial, refine_refit
+
     warnings = []
     if sigma_source == "implicit":
         warnings.append("image measurement sigma not given (no `sigma_px` column or property, no --sigma-px): "
@@ -564,7 +656,6 @@ def _cmd_refine(args) -> int:
             priors = None if args.no_priors else "default"
             r = refine_compensation(models, pts, obs, form=args.method, prior_sigmas_px=priors,
                                     variance_components=args.variance_components)
-            out.mkdir(parents=True, exist_ok=True)
             report.update(gcp_rms_px_before=r.gcp_rms_px_before, gcp_rms_px_after=r.gcp_rms_px_after,
                           loo_rms_px=r.loo_rms_px, variance_factor_a_priori_weights=r.variance_factor,
                           variance_factor=r.variance_factor, measurement_sigma_px_source=sigma_source)
@@ -575,7 +666,8 @@ def _cmd_refine(args) -> int:
                 if fm is None:
                     written.append({"image": src, "file": None, "note": "no model written"})
                 else:
-                    path, fmt = _write_model(fm, src, out, args.format)
+                    path, fmt = _write_model(fm, src, out, args.format, stems[m])
+                    path = str(final / Path(path).name)
                     exact = bool(r.refit_rms_px[m] == 0.0)
                     written.append({"image": src, "file": path, "format": fmt, "exact": exact,
                                     "refit_rms_px": float(r.refit_rms_px[m]),
@@ -585,15 +677,15 @@ def _cmd_refine(args) -> int:
             check = r.check
         elif args.method == "refit":
             r = refine_refit(models, pts, obs)
-            out.mkdir(parents=True, exist_ok=True)
             report.update(gcp_rms_px_before=r.gcp_rms_px_before, gcp_rms_px_after=r.gcp_rms_px_after,
                           loo_rms_px=None, coefficient_prior_sigma=r.coefficient_sigma)
-            report["refined_models"] = [dict(zip(("file", "format"), _write_model(fm, src, out, args.format)),
-                                             image=src) for src, fm in zip(args.rpc, r.models)]
+            report["refined_models"] = []
+            for src, fm, stem in zip(args.rpc, r.models, stems):
+                path, fmt = _write_model(fm, src, out, args.format, stem)
+                report["refined_models"].append({"file": str(final / Path(path).name), "format": fmt, "image": src})
             check = r.check
         else:
             r = refine_ground_polynomial(models, pts, obs, order=int(args.method[-1]))
-            out.mkdir(parents=True, exist_ok=True)
             report.update(ground_polynomial_order=r.order, gcp_rms_m_after=float(np.sqrt(np.mean(
                 np.sum(r.gcp_residuals_m**2, axis=1)))), variance_factor=r.variance_factor,
                 coefficients_m=r.coefficients.tolist(),
@@ -613,16 +705,13 @@ def _cmd_refine(args) -> int:
             nees_basis=t.basis, joint_nees=None if t.joint_nees_dof == 0 else t.joint_nees,
             joint_nees_dof=t.joint_nees_dof, joint_nees_p_value=None if t.joint_nees_dof == 0 else t.joint_nees_p_value)
     report["warnings"] = warnings
-    (out / "report.json").write_text(json.dumps(report, indent=1, default=float))
-    paths = _refine_html(report, r, check, args, out)
+    (out / "report.json").write_text(json_text(report))
+    _refine_html(report, r, check, args, out)
     for w in warnings:
         print(f"sensorgraph: warning: {w}", file=sys.stderr)
     b, a = report.get("gcp_rms_px_before"), report.get("gcp_rms_px_after")
-    if b is not None:
-        print(f"GCP residuals {b:.3f} px RMS before, {a:.3f} px after; report: {out / 'report.json'}, "
-              f"{paths['html']}")
-    else:
-        print(f"report: {out / 'report.json'}, {paths['html']}")
+    where = f"report: {final / 'report.json'}, {final / 'report.html'}"
+    print(f"GCP residuals {b:.3f} px RMS before, {a:.3f} px after; {where}" if b is not None else where)
     return 0
 
 
@@ -670,7 +759,8 @@ def _refine_html(report, r, check, args, out) -> dict:
 def _cmd_demo(args) -> int:
     from estimation.demo import run_demo
 
-    run_demo(args.out, seed=args.seed)
+    with staged_folder(args.out, overwrite=args.overwrite) as stage:
+        run_demo(stage, seed=args.seed, announce_dir=args.out)
     return 0
 
 
@@ -697,7 +787,12 @@ def _cmd_study(args) -> int:
 
     if args.name not in STUDIES:
         raise CLIError(f"unknown study {args.name!r}; choose from {', '.join(sorted(STUDIES))}")
-    importlib.import_module(STUDIES[args.name]).main(args.study_args)
+    try:
+        mod = importlib.import_module(STUDIES[args.name])
+    except ModuleNotFoundError as exc:
+        raise CLIError(f"study {args.name} needs the Python package {exc.name!r}, which is not installed: "
+                       "pip install -e \".[test]\" installs every study's dependencies") from None
+    mod.main(args.study_args)
     return 0
 
 
@@ -705,6 +800,7 @@ def _cmd_fit_rpc(args) -> int:
     from estimation.degeneracy import RankDeficiencyError
     from estimation.fitting import fit_rpc
 
+    output_file(args.out, inputs=[args.file], suffixes=(".rpb", ".json", ".txt"), option="OUT")
     m = _load(args.file)
     try:
         r = fit_rpc(m, order=args.order, same_denominator=args.same_denominator, n_layers=args.layers,
@@ -713,12 +809,13 @@ def _cmd_fit_rpc(args) -> int:
         raise CLIError(str(exc)) from exc
     from factors import to_gdal_metadata, write_rpb, write_rpc_txt
 
-    if args.out.lower().endswith(".rpb"):
-        write_rpb(r.model, args.out)
-    elif args.out.lower().endswith(".json"):
-        Path(args.out).write_text(json.dumps(to_gdal_metadata(r.model), indent=1))
-    else:
-        write_rpc_txt(r.model, args.out)
+    with atomic_path(args.out) as tmp:
+        if args.out.lower().endswith(".rpb"):
+            write_rpb(r.model, tmp)
+        elif args.out.lower().endswith(".json"):
+            tmp.write_text(json.dumps(to_gdal_metadata(r.model), indent=1))
+        else:
+            write_rpc_txt(r.model, tmp)
     print(f"order {args.order} ({'common' if args.same_denominator else 'separate'} denominators) fitted to "
           f"{args.file} on {r.n_points} grid points: check grid RMS {r.rms_check_px:.3g} px, max "
           f"{r.max_check_px:.3g} px; written to {args.out}")
@@ -738,22 +835,54 @@ def _regularization(text):
 
 def _cmd_triangulate(args) -> int:
     from estimation.degeneracy import RankDeficiencyError
-    from estimation.report import accuracy_report, to_markdown, write_report
     from estimation.triangulation import read_block, triangulate
 
     try:
         block = read_block(args.block)
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise CLIError(f"{args.block}: {exc}") from exc
-    try:
-        r = triangulate(block, robust=None if args.robust == "none" else args.robust,
-                        snooping_alpha=None if args.no_snooping else args.alpha,
-                        variance_components=args.variance_components)
-    except (ValueError, RankDeficiencyError) as exc:
-        raise CLIError(str(exc)) from exc
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    final = Path(args.out)
+    inputs = [args.block, *(im.source for im in block.images if im.source)]
+    with staged_folder(final, overwrite=args.overwrite, inputs=inputs) as out:
+        try:
+            r = triangulate(block, robust=None if args.robust == "none" else args.robust,
+                            snooping_alpha=None if args.no_snooping else args.alpha,
+                            variance_components=args.variance_components)
+        except (ValueError, RankDeficiencyError) as exc:
+            raise CLIError(str(exc)) from exc
+        _refuse_failed_block(r, block, args)
+        return _triangulate_into(args, block, r, out, final)
+
+
+MIN_KEPT_FRACTION = 0.5  # an image (or the block) that keeps less of its observations is a failed adjustment
+
+
+def _refuse_failed_block(r, block, args) -> None:
+    """Fail (exit 1, nothing written) when the adjustment threw most of the data away: an image that
+    keeps fewer than half of its observations (or fewer than 3), or a block that keeps fewer than
+    half: a wrong model or wrong image order, not blunders."""
+    st = r.observations.status
+    img = block.observations.image
+    n_all = np.bincount(img, minlength=len(block.images))
+    n_used = np.bincount(img[st == "used"], minlength=len(block.images))
+    bad = [f"{im.id} keeps {u} of {a}" for im, u, a in zip(block.images, n_used, n_all)
+           if a and (u < MIN_KEPT_FRACTION * a or u < 3)]
+    total = int((st == "used").sum())
+    if bad or total < MIN_KEPT_FRACTION * st.size:
+        raise CommandFailed(
+            f"{args.block}: the adjustment kept {total} of {st.size} observations"
+            + (f"; image(s) {'; '.join(bad[:5])}" if bad else "")
+            + ": a wrong model, image order or measurement convention rather than blunders; nothing written")
+
+
+def _triangulate_into(args, block, r, out, final) -> int:
+    """`_cmd_triangulate` after a successful adjustment: writes into the staging folder ``out``
+    (the reports name the files in ``final``, where they are moved)."""
+    from estimation.report import accuracy_report, to_markdown, write_report
+
     written = r.write_models(out / "models", rpc=args.write_rpc, details=True)
+    for v in written.values():
+        v["files"] = [final / Path(f).relative_to(out) for f in v["files"]]
     models = {k: (v["files"] if args.write_rpc else v["files"][0]) for k, v in written.items()}
     refined = [{"image": im.id, "sensor": im.sensor, **written[im.id],
                 "files": [str(x) for x in written[im.id]["files"]]} for im in block.images if im.id in written]
@@ -826,7 +955,7 @@ def _cmd_triangulate(args) -> int:
     print(f"{len(r.rejected)} observation(s) rejected"
           + (f" ({sum(not x.located for x in r.rejected)} with {len(r.unlocatable_points)} point(s) whose blunder "
              f"could not be located: {', '.join(r.unlocatable_points[:10])})" if r.unlocatable_points else "")
-          + f"; report written to {Path(paths['html']).resolve()}")
+          + f"; report written to {(final / Path(paths['html']).name).resolve()}")
     return 0
 
 
@@ -917,12 +1046,62 @@ def _prior_dominated_section(r) -> dict | None:
             "columns": ["image", "posterior/prior variance", "combination (per prior sigma)"], "rows": rows}
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("sensorgraph")
+    except PackageNotFoundError:  # a source tree that is not installed
+        return "(not installed)"
+
+
+def _positive(kind):
+    """An argparse type: a number of ``kind`` (int or float) > 0."""
+    def parse(text):
+        try:
+            x = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not {'an integer' if kind is int else 'a number'}: {text!r}") from None
+        if not (x > 0 and np.isfinite(x)):
+            raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
+        return x
+    parse.__name__ = f"positive {kind.__name__}"
+    return parse
+
+
+def _at_least(n):
+    """An argparse type: an integer >= n."""
+    def parse(text):
+        try:
+            x = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if x < n:
+            raise argparse.ArgumentTypeError(f"must be >= {n}, got {text!r}")
+        return x
+    parse.__name__ = f"integer >= {n}"
+    return parse
+
+
+def _probability(text):
+    """An argparse type: a number strictly between 0 and 1."""
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0.0 < x < 1.0:
+        raise argparse.ArgumentTypeError(f"must be between 0 and 1, got {text!r}")
+    return x
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="sensorgraph",
         description="Photogrammetric adjustment with honest uncertainty. Units: degrees (WGS84), "
         "metres above the WGS84 ellipsoid, pixels with (0, 0) the centre of the top-left pixel.",
     )
+    p.add_argument("--version", action="version", version=f"sensorgraph {_version()}")
+    p.add_argument("--debug", action="store_true", help="show the traceback of an internal error")
     sub = p.add_subparsers(dest="command", required=True)
     rpc = sub.add_parser("rpc", help="rational polynomial camera tools")
     rs = rpc.add_subparsers(dest="rpc_command", required=True)
@@ -933,9 +1112,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     a = rs.add_parser("check", help="localise a grid of image points and project them back")
     a.add_argument("file")
-    a.add_argument("--grid", type=int, default=21, help="points per image axis (default 21)")
-    a.add_argument("--layers", type=int, default=5, help="height layers over the model's range (default 5)")
-    a.add_argument("--tol-px", type=float, default=1e-8, help="localisation tolerance, pixels (default 1e-8)")
+    a.add_argument("--grid", type=_at_least(2), default=21, help="points per image axis, >= 2 (default 21)")
+    a.add_argument("--layers", type=_at_least(1), default=5, help="height layers over the model's range (default 5)")
+    a.add_argument("--tol-px", type=_positive(float), default=1e-8, help="localisation tolerance, pixels > 0 "
+                   "(default 1e-8)")
     a.set_defaults(func=_cmd_check)
 
     a = rs.add_parser("project", help="ground to image; CSV columns lon_deg,lat_deg,h_m in, col_px,row_px out")
@@ -953,7 +1133,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--col-px", dest="col_px", type=float, nargs="+", help="columns (samples), pixels")
     a.add_argument("--row-px", dest="row_px", type=float, nargs="+", help="rows (lines), pixels")
     a.add_argument("--h-m", dest="h_m", type=float, nargs="+", help="heights, metres above the WGS84 ellipsoid")
-    a.add_argument("--tol-px", type=float, default=1e-8, help="tolerance, pixels (default 1e-8)")
+    a.add_argument("--tol-px", type=_positive(float), default=1e-8, help="tolerance, pixels > 0 (default 1e-8)")
     a.add_argument("--out", help="output CSV (default: standard output)")
     a.set_defaults(func=_cmd_localize)
 
@@ -975,7 +1155,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     a.add_argument("--rpc", action="append", required=True, help="RPC file of an image; repeat, in image order")
     a.add_argument("--csv", required=True, help="measurements CSV (see above)")
-    a.add_argument("--sigma-px", type=float, default=1.0, help="pixel sigma when the CSV has no sigma_px (default 1)")
+    a.add_argument("--sigma-px", type=_positive(float), default=1.0,
+                   help="pixel sigma when the CSV has no sigma_px (default 1)")
     a.add_argument("--min-angle-deg", type=float, default=1.0,
                    help="refuse points whose rays meet at less than this, degrees (default 1)")
     a.add_argument("--out", help="output .csv or .geojson (default: CSV on standard output)")
@@ -1015,6 +1196,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--sigma-px", type=float, default=None,
                    help="image measurement sigma, pixels, where the GCP file has no `sigma_px` (default 1, "
                         "with a warning)")
+    a.add_argument("--overwrite", action="store_true", help="write into a non-empty --out folder")
     a.add_argument("--variance-components", default="test", choices=("test", "always", "off"),
                    help="estimate the sigma of each observation group (each image's measurements, the GCP "
                         "coordinates, the priors) and reweight: `test` (default) where the data contradict the "
@@ -1036,11 +1218,13 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--out", required=True, help="output folder")
     a.add_argument("--robust", choices=("huber", "cauchy", "none"), default="huber",
                    help="robust loss of the first stage (default huber)")
-    a.add_argument("--alpha", type=float, default=0.001, help="data-snooping significance level (default 0.001)")
+    a.add_argument("--alpha", type=_probability, default=0.001,
+                   help="data-snooping significance level, 0 < alpha < 1 (default 0.001)")
     a.add_argument("--no-snooping", action="store_true", help="no blunder tests")
     a.add_argument("--write-rpc", action="store_true",
                    help="also write an RPC (_rpc.txt, fitted to the adjusted model, Tao and Hu) for every rigorous "
                         "image, for GDAL users")
+    a.add_argument("--overwrite", action="store_true", help="write into a non-empty --out folder")
     a.add_argument("--variance-components", default="off", choices=("off", "test", "always"),
                    help="the measurement sigma of each sensor kind is always estimated and reported; `test` re-runs "
                         "the adjustment with the sigmas the data contradict replaced by their estimates, `always` "
@@ -1055,8 +1239,8 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("out", help="output file")
     a.add_argument("--order", type=int, choices=(1, 2, 3), default=3)
     a.add_argument("--same-denominator", action="store_true", help="common denominator (order 1: the DLT)")
-    a.add_argument("--layers", type=int, default=5, help="elevation layers (default 5)")
-    a.add_argument("--grid", type=int, default=10, help="grid points per image axis per layer (default 10)")
+    a.add_argument("--layers", type=_at_least(1), default=5, help="elevation layers (default 5)")
+    a.add_argument("--grid", type=_at_least(2), default=10, help="grid points per image axis per layer (default 10)")
     a.add_argument("--method", choices=("direct", "iterative"), default="direct")
     a.add_argument("--regularization", type=_regularization, default=None,
                    help="none (default), gcv, lcurve, or a Tikhonov weight")
@@ -1067,7 +1251,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "package; GCPs, tie and check points; refinement; intersection; an accuracy report "
                        "(HTML, JSON, Markdown, figures) written to --out, named at the end. About 10 s.")
     a.add_argument("--out", default="sensorgraph_demo", help="output folder (default ./sensorgraph_demo)")
-    a.add_argument("--seed", type=int, default=2013, help="random seed (default 2013)")
+    a.add_argument("--seed", type=_at_least(0), default=2013, help="random seed, an integer >= 0 (default 2013)")
+    a.add_argument("--overwrite", action="store_true", help="write into a non-empty --out folder")
     a.set_defaults(func=_cmd_demo)
 
     a = sub.add_parser("study", help="run a study or benchmark by name (options after the name go to it)",
@@ -1080,12 +1265,42 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run a subcommand; returns the exit status.
+
+    0 done; 1 the computation failed or some results are bad (their rows or the
+    report say which); 2 bad input or usage (one line naming the file, line, field
+    or id); 141 the reader of standard output went away (``| head``). Tracebacks
+    only with ``--debug``.
+    """
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
     except CLIError as exc:
         print(f"sensorgraph: error: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
+    except CommandFailed as exc:
+        print(f"sensorgraph: failed: {exc}", file=sys.stderr)
+        return EXIT_FAILED
+    except BrokenPipeError:
+        # stop quietly; point stdout at /dev/null so that the interpreter's final flush cannot fail again
+        with contextlib.suppress(OSError, ValueError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_PIPE
+    except KeyboardInterrupt:
+        print("sensorgraph: interrupted (nothing written)", file=sys.stderr)
+        return 130
+    except OSError as exc:
+        if args.debug:
+            raise
+        where = exc.filename if exc.filename is not None else "?"
+        print(f"sensorgraph: error: {where}: {exc.strerror or exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except Exception as exc:  # an internal error: one line, the traceback with --debug
+        if args.debug:
+            raise
+        print(f"sensorgraph: internal error: {type(exc).__name__}: {exc} (rerun with --debug for the "
+              "traceback, and please report it)", file=sys.stderr)
+        return EXIT_FAILED
 
 
 if __name__ == "__main__":  # pragma: no cover

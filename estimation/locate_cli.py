@@ -22,14 +22,15 @@ The lead registers the parser: ``add_locate_parser(subparsers)`` in
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import sys
-from pathlib import Path
 
 import numpy as np
 
-from .cli import CLIError, _load
+from .cli import _load
+from .cli_output import CLIError, atomic_file, output_file, text_stream
 
 __all__ = ["add_locate_parser", "cmd_locate", "read_pixels", "write_points"]
 
@@ -42,12 +43,8 @@ def read_pixels(path: str):
 
     Errors (`CLIError`) name the file, the line and the field.
     """
-    try:
-        f = Path(path).open(newline="")
-    except OSError as exc:
-        raise CLIError(f"{path}: cannot open: {exc.strerror}") from exc
     need = ("point_id", "col_px", "row_px")
-    with f:
+    with text_stream(path) as f:
         reader = csv.DictReader(f)
         if reader.fieldnames is None:
             raise CLIError(f"{path}: empty file, expected a header with {', '.join(need)}[, sigma_px]")
@@ -107,18 +104,15 @@ def write_points(out: str | None, cols: dict, lon, lat, h, has_point) -> None:
             geom = ({"type": "Point", "coordinates": [float(lon[k]), float(lat[k]), float(h[k])]}
                     if has_point[k] else None)
             feats.append({"type": "Feature", "geometry": geom, "properties": props})
-        Path(out).write_text(json.dumps({"type": "FeatureCollection", "features": feats}, indent=1))
+        with atomic_file(out) as f:
+            f.write(json.dumps({"type": "FeatureCollection", "features": feats}, indent=1))
         return
-    f = open(out, "w", newline="") if out else sys.stdout
-    try:
+    with (atomic_file(out, "w", newline="") if out else contextlib.nullcontext(sys.stdout)) as f:
         w = csv.writer(f, lineterminator="\n")
         w.writerow(list(cols))
         for k in range(n):
             cells = (_cell(name, v[k]) for name, v in cols.items())
             w.writerow([x if isinstance(x, (str, int)) else repr(x) for x in cells])
-    finally:
-        if f is not sys.stdout:
-            f.close()
 
 
 def cmd_locate(args) -> int:
@@ -132,6 +126,8 @@ def cmd_locate(args) -> int:
         raise CLIError(f"--dem-sigma-m must be a non-negative number of metres, got {args.dem_sigma_m}")
     if not (args.sigma_px > 0 and np.isfinite(args.sigma_px)):
         raise CLIError(f"--sigma-px must be a positive number of pixels, got {args.sigma_px}")
+    if args.out:
+        output_file(args.out, inputs=[args.model, args.dem, args.csv], suffixes=(".csv", ".geojson", ".json"))
     model = _load(args.model)
     ids, col, row, sig = read_pixels(args.csv)
     try:

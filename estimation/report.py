@@ -26,7 +26,6 @@ from __future__ import annotations
 import base64
 import html
 import io
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,6 +33,7 @@ import numpy as np
 from scipy import stats
 
 from .accuracy import LE90_FACTOR, ce90_predicted
+from .cli_output import json_text
 from .nees import nees_tests
 
 __all__ = ["AccuracyReport", "accuracy_report", "error_ellipses", "write_report"]
@@ -305,17 +305,6 @@ def to_markdown(rep: AccuracyReport) -> str:
     return "\n".join(lines)
 
 
-def _json_default(x):
-    """numpy scalars and arrays, paths: as JSON numbers, lists and strings."""
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, (np.floating, np.integer, np.bool_)):
-        return x.item()
-    if isinstance(x, Path):
-        return str(x)
-    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
-
-
 def write_report(rep: AccuracyReport, out_dir, *, json_file: bool = True) -> dict:
     """Write report.json (unless ``json_file`` is False: a caller with its own), report.md,
     report.html and the figures into ``out_dir``; returns their paths."""
@@ -326,7 +315,7 @@ def write_report(rep: AccuracyReport, out_dir, *, json_file: bool = True) -> dic
         (out / name).write_bytes(png)
         paths[name] = str(out / name)
     if json_file:
-        (out / "report.json").write_text(json.dumps(rep.numbers, indent=1, default=_json_default))
+        (out / "report.json").write_text(json_text(rep.numbers))  # strict JSON: NaN written as null
         paths["json"] = str(out / "report.json")
     md = to_markdown(rep)
     (out / "report.md").write_text(md + "\n")

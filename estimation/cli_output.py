@@ -1,0 +1,206 @@
+"""Inputs read strictly and outputs that never lose data, for the command line.
+
+`text_stream` reads a text input (UTF-8, with or without a byte-order mark) and
+names the file and line of an undecodable byte.
+
+Every file a subcommand writes goes through here:
+
+- `output_file` checks an output file name before any work is done: not a
+  folder, its folder exists, not one of the inputs, an extension the
+  command can write;
+- `atomic_file` writes under a temporary name beside the target and renames
+  it when complete (a failure or an interrupt leaves the old file, or none);
+- `staged_folder` does the same for output folders: everything is written
+  into a hidden sibling folder and moved into place only when the command
+  succeeded; a non-empty folder is refused unless ``overwrite``, and no
+  file may replace an input.
+
+Errors are `CLIError` (exit status 2) naming the option and the path.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import math
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+__all__ = ["CLIError", "CommandFailed", "atomic_file", "atomic_path", "json_text", "output_file", "same_file",
+           "staged_folder", "text_stream", "unique_names"]
+
+
+class CLIError(Exception):
+    """Bad input or usage: printed as one line without a traceback, exit status 2."""
+
+
+class CommandFailed(Exception):
+    """The computation failed on valid input (one line, exit status 1); nothing is written."""
+
+
+def text_stream(path) -> io.StringIO:
+    """The text of an input file (UTF-8; a byte-order mark is dropped) as a stream for `csv`.
+
+    Raises
+    ------
+    CLIError
+        The file cannot be read, or is not UTF-8 (naming the line and the byte).
+    """
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise CLIError(f"{path}: cannot read: {exc.strerror}") from None
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = data[: exc.start].count(b"\n") + 1
+        raise CLIError(f"{path}: line {line}: not UTF-8 text (byte 0x{data[exc.start]:02x}); save the file as "
+                       "UTF-8") from None
+    return io.StringIO(text, newline=None)
+
+
+def same_file(a, b) -> bool:
+    """Whether paths ``a`` and ``b`` name the same file (existing or not)."""
+    pa, pb = Path(a), Path(b)
+    if pa.exists() and pb.exists():
+        return os.path.samefile(pa, pb)
+    return pa.resolve() == pb.resolve()
+
+
+def output_file(path, *, inputs=(), suffixes=None, option: str = "--out") -> Path:
+    """Check an output file name before any work is done.
+
+    Parameters
+    ----------
+    path : str or Path
+    inputs : iterable of str or Path
+        The command's input files: the output must not be one of them.
+    suffixes : iterable of str, optional
+        Extensions (lower case, with the dot) the command writes; another is refused.
+    option : str
+        How the user gave ``path`` (named in the messages).
+
+    Raises
+    ------
+    CLIError
+        A folder, a missing folder, an input, or an extension the command cannot write.
+    """
+    p = Path(path)
+    if p.is_dir():
+        raise CLIError(f"{option} {path}: is a folder; give a file name")
+    if not p.parent.is_dir():
+        raise CLIError(f"{option} {path}: folder {p.parent} does not exist")
+    for src in inputs:
+        if same_file(p, src):
+            raise CLIError(f"{option} {path}: is the input {src}; refusing to write over an input")
+    if suffixes is not None:
+        allowed = tuple(suffixes)
+        if p.suffix.lower() not in allowed:
+            raise CLIError(f"{option} {path}: cannot tell the format from the extension {p.suffix or '(none)'!r}; "
+                           f"give one of {', '.join(allowed)}")
+    return p
+
+
+@contextlib.contextmanager
+def atomic_path(path):
+    """A temporary path beside ``path`` to write to; renamed to ``path`` on success.
+
+    For writers that take a file name (``write_rpc_txt``, ``write_rpb``). On an exception the
+    temporary file is removed and ``path`` is untouched.
+    """
+    p = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".part", dir=p.parent)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.replace(tmp, p)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+@contextlib.contextmanager
+def atomic_file(path, mode: str = "w", **kwargs):
+    """Open ``path`` for writing under a temporary name beside it; renamed on success.
+
+    Yields the open file; on an exception the temporary file is removed and ``path`` is untouched.
+    """
+    with atomic_path(path) as tmp, open(tmp, mode, **kwargs) as f:
+        yield f
+
+
+def unique_names(names) -> list[str]:
+    """``names`` with repeats made distinct by a ``_<k>`` suffix (k = position in the list).
+
+    ``["RPC", "RPC", "b"] -> ["RPC_0", "RPC_1", "b"]``: vendors name every image's file alike.
+    """
+    names = list(names)
+    seen = {}
+    for n in names:
+        seen[n] = seen.get(n, 0) + 1
+    return [f"{n}_{k}" if seen[n] > 1 else n for k, n in enumerate(names)]
+
+
+@contextlib.contextmanager
+def staged_folder(out, *, overwrite: bool = False, inputs=(), option: str = "--out"):
+    """An output folder written in one step.
+
+    Yields a hidden staging folder beside ``out``; when the block exits without an
+    exception its files are moved into ``out`` (created, with missing parents), else
+    the staging folder is removed and ``out`` is as it was.
+
+    Raises
+    ------
+    CLIError
+        ``out`` is a file; ``out`` is not empty and not ``overwrite``; a file would
+        replace one of ``inputs``; the folder cannot be created.
+    """
+    o = Path(out)
+    if o.exists() and not o.is_dir():
+        raise CLIError(f"{option} {out}: is a file, not a folder")
+    if o.is_dir() and any(o.iterdir()) and not overwrite:
+        raise CLIError(f"{option} {out}: folder is not empty; give --overwrite to write into it (files of the "
+                       "same name are replaced) or name another folder")
+    try:
+        o.parent.mkdir(parents=True, exist_ok=True)
+        stage = Path(tempfile.mkdtemp(prefix=f".{o.name}.", suffix=".part", dir=o.parent))
+    except OSError as exc:
+        raise CLIError(f"{option} {out}: cannot create the folder: {exc.strerror or exc}") from None
+    try:
+        yield stage
+        files = [p for p in stage.rglob("*") if not p.is_dir()]
+        targets = [o / p.relative_to(stage) for p in files]
+        for t in targets:
+            for src in inputs:
+                if same_file(t, src):
+                    raise CLIError(f"{option} {out}: writing {t.name} would replace the input {src}")
+        o.mkdir(exist_ok=True)
+        for p, t in zip(files, targets):
+            t.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(p, t)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+
+
+def _plain(x):
+    """``x`` with numpy scalars/arrays as Python numbers/lists and non-finite floats as None."""
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    if hasattr(x, "tolist") and not isinstance(x, (str, bytes)):
+        return _plain(x.tolist())
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, Path):
+        return str(x)
+    return x
+
+
+def json_text(obj, indent: int = 1) -> str:
+    """Strict JSON (RFC 8259): NaN and infinities written as null, numpy values as numbers."""
+    return json.dumps(_plain(obj), indent=indent, allow_nan=False)

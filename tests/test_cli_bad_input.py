@@ -1,0 +1,313 @@
+"""Bad input through every subcommand (issue 17): each case must end with the documented exit status
+(2 bad input or usage, 1 a failed computation), one message line naming the culprit (file, line,
+field, option or id), no traceback, no internal error, and no output written or changed.
+
+The cases are data: a name, the arguments (with {placeholders} for files made here), the exit
+status, a regular expression the message must match, and the paths that must not appear or change.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from estimation.cli import main
+
+from .conftest import rpc_path
+
+PLEIADES = rpc_path("s2p_phr1a_calanques1_RPC.XML")
+QB = rpc_path("orthority_qb02_basic1b_geotiff_rpc.json")
+QB_GCPS = rpc_path("orthority_qb02_basic1b_gcps.geojson")
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    """The files the cases name: good inputs, broken copies and output places."""
+    d = tmp_path_factory.mktemp("bad_input")
+    f = {"dir": d}
+    f["rpc"] = d / "RPC.XML"
+    shutil.copy(PLEIADES, f["rpc"])
+    f["qb"] = d / "qb_rpc.json"
+    shutil.copy(QB, f["qb"])
+    for name in ("a", "b"):  # two images whose RPC files have the same name (vendors do this)
+        (d / name).mkdir()
+        shutil.copy(QB, d / name / "qb_rpc.json")
+    f["garbage"] = d / "garbage_RPC.txt"
+    f["garbage"].write_text("LINE_OFF: twelve\nthis is not an RPC\n")
+    f["ground"] = d / "ground.csv"
+    f["ground"].write_text("lon_deg,lat_deg,h_m\n5.5,43.25,100\n5.52,43.27,120\n")
+    f["bom"] = d / "bom.csv"
+    f["bom"].write_bytes(b"\xef\xbb\xbflon_deg,lat_deg,h_m\n5.5,43.25,100\n")
+    f["latin1"] = d / "latin1.csv"
+    f["latin1"].write_bytes(b"lon_deg,lat_deg,h_m\n5.5,43.25,100\n5.5,43.25,100 # caf\xe9\n")
+    f["badnum"] = d / "badnum.csv"
+    f["badnum"].write_text("lon_deg,lat_deg,h_m\n5.5,43.25,100\n5.5,north,100\n")
+    f["existing"] = d / "existing.csv"
+    f["existing"].write_text("keep me\n")
+    # measurements for intersect
+    f["meas"] = d / "meas.csv"
+    f["meas"].write_text("point_id,image,col_px,row_px\np1,0,100,200\np1,1,110,190\n")
+    f["meas_img"] = d / "meas_img.csv"
+    f["meas_img"].write_text("point_id,image,col_px,row_px\np1,0,100,200\np1,7,110,190\n")
+    f["meas_twice"] = d / "meas_twice.csv"
+    f["meas_twice"].write_text("point_id,image,col_px,row_px\np1,0,100,200\np1,1,110,190\np1,0,101,201\n")
+    f["meas_sigma"] = d / "meas_sigma.csv"
+    f["meas_sigma"].write_text("point_id,image,col_px,row_px,sigma_px\np1,0,100,200,0\np1,1,110,190,1\n")
+    # GCPs for refine: the real QuickBird points as CSV, and broken copies
+    feats = json.loads(QB_GCPS.read_text())["features"]
+    rows = [(p["properties"].get("id", f"g{i}"), *p["geometry"]["coordinates"], *p["properties"]["ji"])
+            for i, p in enumerate(feats)]
+    head = "id,lon_deg,lat_deg,h_m,col_px_0,row_px_0\n"
+    body = "".join(f"{r[0]},{r[1]!r},{r[2]!r},{r[3]!r},{r[4]!r},{r[5]!r}\n" for r in rows)
+    f["gcps"] = d / "gcps.csv"
+    f["gcps"].write_text(head + body)
+    f["gcps_two"] = d / "gcps_two.csv"
+    f["gcps_two"].write_text("id,lon_deg,lat_deg,h_m,col_px_0,row_px_0,col_px_1,row_px_1\n" + "".join(
+        f"{r[0]},{r[1]!r},{r[2]!r},{r[3]!r},{r[4]!r},{r[5]!r},{r[4]!r},{r[5]!r}\n" for r in rows))
+    f["gcps_check"] = d / "gcps_check.csv"
+    f["gcps_check"].write_text("id,lon_deg,lat_deg,h_m,col_px_0,row_px_0,role\n" + "".join(
+        f"{r[0]},{r[1]!r},{r[2]!r},{r[3]!r},{r[4]!r},{r[5]!r},check\n" for r in rows))
+    f["gcps_cols"] = d / "gcps_cols.csv"
+    f["gcps_cols"].write_text("name,lon,lat,h,col_px_0,row_px_0\n" + body)
+    f["gcps_norow"] = d / "gcps_norow.csv"
+    f["gcps_norow"].write_text(head + body.replace(f",{rows[1][5]!r}\n", ",\n", 1))
+    f["gcps_dup"] = d / "gcps_dup.csv"
+    f["gcps_dup"].write_text(head + body + body.splitlines(keepends=True)[0])
+    f["gcps_high"] = d / "gcps_high.csv"
+    f["gcps_high"].write_text(head + body.replace(f",{rows[2][3]!r},", ",214000.0,", 1))
+    f["gcps_far"] = d / "gcps_far.csv"
+    f["gcps_far"].write_text(head + body.replace(f",{rows[2][2]!r},", f",{rows[2][2] + 4.5!r},", 1))
+    f["gcps_img5"] = d / "gcps_img5.csv"
+    f["gcps_img5"].write_text("id,lon_deg,lat_deg,h_m,col_px_5,row_px_5\n" + body)
+    f["gcps_role"] = d / "gcps_role.csv"
+    f["gcps_role"].write_text("id,lon_deg,lat_deg,h_m,col_px_0,row_px_0,role\n" + "".join(
+        f"{r[0]},{r[1]!r},{r[2]!r},{r[3]!r},{r[4]!r},{r[5]!r},{'control' if i == 3 else 'gcp'}\n"
+        for i, r in enumerate(rows)))
+    f["full"] = d / "full_out"
+    f["full"].mkdir()
+    (f["full"] / "old.txt").write_text("an earlier result\n")
+    # a block file for triangulate
+    from estimation.triangulation import write_block
+
+    from .test_triangulation import make_scene
+
+    sc = make_scene(11, n_tie=40, n_gcp=6, n_check=3)
+    write_block(sc.block, d / "block.json")
+    f["block"] = d / "block.json"
+    blk = json.loads(f["block"].read_text())
+    rpcs = [im for im in blk["images"] if im["sensor"] == "rpc"]
+
+    def variant(name, change):
+        b = json.loads(json.dumps(blk))
+        change(b)
+        f[name] = d / f"{name}.json"
+        f[name].write_text(json.dumps(b))
+
+    def scramble(b):  # one image's measurements belong to another image (or another model): 300 px off
+        rng = np.random.default_rng(0)
+        for o in b["observations"]:
+            if o["image"] == rpcs[0]["id"]:
+                o["col_px"] += rng.uniform(-300, 300)
+                o["row_px"] += rng.uniform(-300, 300)
+
+    variant("block_wrong_model", scramble)
+    g = next(i for i, p in enumerate(blk["points"]) if p["role"] == "gcp")
+    variant("block_singular", lambda b: b["points"][g].update(cov_enu_m2=[[1, 0, 0], [0, 1, 0], [0, 0, 0]]))
+    variant("block_twice", lambda b: b["observations"].append(dict(b["observations"][0])))
+    f["block_gcp_id"] = blk["points"][g]["id"]
+    f["wrong_image"] = rpcs[0]["id"]
+    f["block_text"] = d / "block_text.json"
+    f["block_text"].write_text("{this is not json")
+    return f
+
+
+NEW = "{dir}/new_out"  # an output that must not be created
+
+CASES = [
+    # name, argv, exit status, message pattern, paths that must not exist afterwards
+    ("info: missing file", "rpc info {dir}/nope_RPC.txt", 2, r"nope_RPC\.txt: cannot read", ()),
+    ("info: not an RPC", "rpc info {garbage}", 2, r"garbage_RPC\.txt", ()),
+    ("check: --grid 0", "rpc check {rpc} --grid 0", 2, r"--grid: must be >= 2", ()),
+    ("check: --tol-px 0", "rpc check {rpc} --tol-px 0", 2, r"--tol-px: must be > 0", ()),
+    ("check: --layers -1", "rpc check {rpc} --layers -1", 2, r"--layers: must be >= 1", ()),
+    ("project: words for numbers", "rpc project {rpc} --lon-deg a b c --lat-deg 1 --h-m 1", 2, r"--lon-deg", ()),
+    ("project: unequal lists", "rpc project {rpc} --lon-deg 5.5 5.51 5.52 --lat-deg 43.2 43.21 --h-m 100", 2,
+     r"--lat-deg has 2", ()),
+    ("project: --csv and --lon-deg", "rpc project {rpc} --csv {ground} --lon-deg 5.5", 2,
+     r"not both .*--lon-deg", ()),
+    ("project: --out is a folder", "rpc project {rpc} --csv {ground} --out {dir}", 2, r"is a folder", ()),
+    ("project: --out in a missing folder", "rpc project {rpc} --csv {ground} --out {dir}/no/such/p.csv", 2,
+     r"folder .*no/such does not exist", ("{dir}/no",)),
+    ("project: --out is the input", "rpc project {rpc} --csv {ground} --out {ground}", 2,
+     r"is the input .*ground\.csv", ()),
+    ("project: --out extension", "rpc project {rpc} --csv {ground} --out {dir}/p.xyz", 2,
+     r"extension '\.xyz'.*\.csv", ("{dir}/p.xyz",)),
+    ("project: missing column", "rpc project {rpc} --csv {meas}", 2, r"meas\.csv: line 1: missing column", ()),
+    ("project: not UTF-8", "rpc project {rpc} --csv {latin1}", 2, r"latin1\.csv: line 3: not UTF-8", ()),
+    ("project: word in a number field", "rpc project {rpc} --csv {badnum}", 2,
+     r"badnum\.csv: line 3: field `lat_deg`", ()),
+    ("localize: --tol-px -1", "rpc localize {rpc} --col-px 1 --row-px 1 --h-m 1 --tol-px -1", 2,
+     r"--tol-px: must be > 0", ()),
+    ("localize: --out over an existing input", "rpc localize {rpc} --csv {ground} --out {rpc}", 2,
+     r"is the input", ()),
+    ("convert: OUT is the input", "rpc convert {rpc} {rpc} --to txt", 2, r"is the input", ()),
+    ("convert: OUT extension against --to", "rpc convert {rpc} {dir}/x_rpc.txt --to rpb", 2,
+     r"extension '\.txt'.*\.rpb", ("{dir}/x_rpc.txt",)),
+    ("fit-rpc: OUT is the input", "fit-rpc {rpc} {rpc}", 2, r"is the input", ()),
+    ("fit-rpc: --grid 1", "fit-rpc {rpc} {dir}/f_rpc.txt --grid 1", 2, r"--grid: must be >= 2",
+     ("{dir}/f_rpc.txt",)),
+    ("fit-rpc: OUT in a missing folder", "fit-rpc {rpc} {dir}/nowhere/f_rpc.txt", 2, r"does not exist",
+     ("{dir}/nowhere",)),
+    ("intersect: one image", "intersect --rpc {rpc} --csv {meas}", 2, r"at least two --rpc", ()),
+    ("intersect: image index", "intersect --rpc {rpc} --rpc {rpc} --csv {meas_img}", 2,
+     r"meas_img\.csv: line 3: field `image`: 7", ()),
+    ("intersect: measured twice", "intersect --rpc {rpc} --rpc {rpc} --csv {meas_twice}", 2,
+     r"line 4: point 'p1' is measured twice in image 0", ()),
+    ("intersect: sigma_px 0", "intersect --rpc {rpc} --rpc {rpc} --csv {meas_sigma}", 2,
+     r"line 2: field `sigma_px`", ()),
+    ("intersect: --sigma-px 0", "intersect --rpc {rpc} --rpc {rpc} --csv {meas} --sigma-px 0", 2,
+     r"--sigma-px: must be > 0", ()),
+    ("intersect: --out extension", "intersect --rpc {rpc} --rpc {rpc} --csv {meas} --out {dir}/p.shp", 2,
+     r"extension '\.shp'", ("{dir}/p.shp",)),
+    ("refine: non-empty --out", "refine {qb} --gcps {gcps} --out {full}", 2, r"full_out: folder is not empty.*"
+     r"--overwrite", ()),
+    ("refine: --out is a file", "refine {qb} --gcps {gcps} --out {existing}", 2, r"existing\.csv: is a file", ()),
+    ("refine: no GCPs", "refine {qb} --gcps {gcps_check} --out " + NEW, 2, r"gcps_check\.csv: no GCPs", (NEW,)),
+    ("refine: wrong column names", "refine {qb} --gcps {gcps_cols} --out " + NEW, 2,
+     r"gcps_cols\.csv: line 1: missing column\(s\) id, lon_deg", (NEW,)),
+    ("refine: --sigma-px -1", "refine {qb} --gcps {gcps} --sigma-px -1 --out " + NEW, 2, r"--sigma-px", (NEW,)),
+    ("refine: col without row", "refine {qb} --gcps {gcps_norow} --out " + NEW, 2,
+     r"gcps_norow\.csv: line 3: point .*`col_px_0` is given but `row_px_0` is empty", (NEW,)),
+    ("refine: duplicate ids", "refine {qb} --gcps {gcps_dup} --out " + NEW, 2, r"given twice", (NEW,)),
+    ("refine: a height of 214 km", "refine {qb} --gcps {gcps_high} --out " + NEW, 2,
+     r"h_m 214000 is not a place on the Earth", (NEW,)),
+    ("refine: 4.5 degrees outside the ground box", "refine {qb} --gcps {gcps_far} --out " + NEW, 2,
+     r"outside the ground box of image 0 .*latitude", (NEW,)),
+    ("refine: column for a missing image", "refine {qb} --gcps {gcps_img5} --out " + NEW, 2,
+     r"column `col_px_5` is for image 5, but 1 RPC file", (NEW,)),
+    ("refine: unknown role", "refine {qb} --gcps {gcps_role} --out " + NEW, 2, r"role must be .*'control'",
+     (NEW,)),
+    ("triangulate: not JSON", "triangulate {block_text} --out " + NEW, 2, r"block_text\.json: not JSON", (NEW,)),
+    ("triangulate: singular GCP covariance", "triangulate {block_singular} --out " + NEW, 2,
+     r"points\[\d+\]: point '{block_gcp_id}' \(gcp\): `cov_enu_m2` is singular", (NEW,)),
+    ("triangulate: measured twice", "triangulate {block_twice} --out " + NEW, 2, r"is measured twice in image",
+     (NEW,)),
+    ("triangulate: --alpha 2", "triangulate {block} --alpha 2 --out " + NEW, 2, r"--alpha: must be between 0 and 1",
+     (NEW,)),
+    ("triangulate: non-empty --out", "triangulate {block} --out {full}", 2, r"folder is not empty", ()),
+    ("triangulate: a wrong model", "triangulate {block_wrong_model} --out " + NEW, 1,
+     r"failed: .*image\(s\) {wrong_image} keeps \d+ of \d+.*nothing written", (NEW,)),
+    ("demo: --seed -1", "demo --seed -1 --out " + NEW, 2, r"--seed: must be >= 0", (NEW,)),
+    ("demo: non-empty --out", "demo --out {full}", 2, r"folder is not empty", ()),
+    ("study: unknown", "study no-such-study", 2, r"unknown study 'no-such-study'", ()),
+    ("locate: --out is the input", "locate {rpc} --dem {dir}/dem.tif --csv {meas} --out {meas}", 2,
+     r"is the input .*meas\.csv", ()),
+    ("no subcommand", "", 2, r"required", ()),
+]
+
+
+def _snapshot(d):
+    return {p: p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
+def test_bad_input(case, files, capsys):
+    name, argv, status, pattern, absent = case
+    fill = {k: str(v) for k, v in files.items()}
+    args = [a.format(**fill) for a in argv.split()]
+    before = _snapshot(files["dir"])
+    try:
+        rc = main(args)
+    except SystemExit as exc:  # argparse's usage errors
+        rc = exc.code
+    err = capsys.readouterr().err
+    assert rc == status, (name, rc, err)
+    assert "Traceback" not in err and "internal error" not in err, err
+    if pattern is not None:
+        msg = [ln for ln in err.splitlines() if ln.startswith("sensorgraph") and "error" in ln or "failed:" in ln]
+        assert len(msg) == 1, err  # one message line (argparse adds its usage line above it)
+        assert re.search(pattern.format(**fill), msg[0]), (pattern, msg[0])
+    for a in absent:
+        assert not Path(a.format(**fill)).exists(), a
+    after = _snapshot(files["dir"])
+    if status != 0:
+        assert after == before, sorted(set(after) ^ set(before)) or "a file changed"
+        assert not [p for p in files["dir"].rglob(".*.part")], "a staging file was left behind"
+
+
+def test_refine_images_with_the_same_file_name_keep_both(files, capsys):
+    """Two images whose RPC files are both called qb_rpc.json: two refined models, not one over the other."""
+    out = files["dir"] / "two"
+    a, b = files["dir"] / "a" / "qb_rpc.json", files["dir"] / "b" / "qb_rpc.json"
+    assert main(["refine", str(a), str(b), "--gcps", str(files["gcps_two"]), "--out", str(out)]) == 0
+    rep = json.loads((out / "report.json").read_text())
+    written = [e["file"] for e in rep["refined_models"]]
+    assert len(set(written)) == 2 and all((out / w.split("/")[-1]).exists() for w in written), written
+    from factors import read_rpc
+
+    m0, m1 = (read_rpc(w) for w in written)
+    # the same measurements in both images, refined with the same priors: the same correction
+    assert abs(m0.samp_off - m1.samp_off) < 1e-6 and abs(m0.samp_off - read_rpc(QB).samp_off) > 0.1
+    assert not list(files["dir"].glob(".two.*"))
+
+
+def test_report_json_is_strict_json(files, capsys):
+    """report.json never holds NaN or Infinity (not JSON): absent numbers are null."""
+    from estimation.cli_output import json_text
+
+    out = files["dir"] / "strict"
+    assert main(["refine", str(files["qb"]), "--gcps", str(files["gcps"]), "--out", str(out)]) == 0
+    text = (out / "report.json").read_text()
+    json.loads(text, parse_constant=lambda c: pytest.fail(f"report.json holds {c}"))
+    back = json.loads(json_text({"a": float("nan"), "b": np.float64(np.inf), "c": np.array([1.5, np.nan]),
+                                 "d": (np.int64(3), np.bool_(True)), "e": Path("x")}))
+    assert back == {"a": None, "b": None, "c": [1.5, None], "d": [3, True], "e": "x"}
+
+
+def test_staged_folder_never_replaces_an_input(tmp_path):
+    """--overwrite into the folder that holds an input: a file of the input's name is refused, and
+    nothing of the staged output lands (the input is unchanged)."""
+    from estimation.cli_output import CLIError, staged_folder
+
+    out = tmp_path / "out"
+    out.mkdir()
+    src = out / "img_rpc.txt"
+    src.write_text("the input\n")
+    with pytest.raises(CLIError, match="would replace the input"):
+        with staged_folder(out, overwrite=True, inputs=[src]) as stage:
+            (stage / "report.json").write_text("{}")
+            (stage / "img_rpc.txt").write_text("the output\n")
+    assert src.read_text() == "the input\n" and sorted(p.name for p in out.iterdir()) == ["img_rpc.txt"]
+    assert [p.name for p in tmp_path.iterdir()] == ["out"]  # no staging folder left
+
+
+def test_version_and_debug(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    assert re.fullmatch(r"sensorgraph \S+\n", out), out
+
+
+def test_broken_pipe_is_quiet(tmp_path):
+    """`sensorgraph rpc project ... | head -1`: the reader goes away; no traceback, status 141."""
+    n = 200_000
+    rng = np.random.default_rng(1)
+    pts = tmp_path / "many.csv"
+    pts.write_text("lon_deg,lat_deg,h_m\n" + "".join(
+        f"{5.5 + 0.01 * float(a)!r},{43.25 + 0.01 * float(b)!r},100\n" for a, b in rng.uniform(-1, 1, (n, 2))))
+    cmd = [sys.executable, "-m", "estimation.cli", "rpc", "project", str(PLEIADES), "--csv", str(pts)]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p.stdout.readline()
+    p.stdout.close()  # as `head -1` does
+    err = p.stderr.read().decode()
+    rc = p.wait(timeout=120)
+    assert "Traceback" not in err and "Error" not in err, err
+    assert rc == 141, (rc, err)

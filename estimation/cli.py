@@ -655,7 +655,7 @@ def _refine_into(args, models, pts, obs, datums, sigma_source, stems, out, final
         if args.method in ("shift", "shift-drift", "affine"):
             priors = None if args.no_priors else "default"
             r = refine_compensation(models, pts, obs, form=args.method, prior_sigmas_px=priors,
-                                    variance_components=args.variance_components)
+                                    variance_components=args.variance_components, leave_one_out=not args.no_loo)
             report.update(gcp_rms_px_before=r.gcp_rms_px_before, gcp_rms_px_after=r.gcp_rms_px_after,
                           loo_rms_px=r.loo_rms_px, variance_factor_a_priori_weights=r.variance_factor,
                           variance_factor=r.variance_factor, measurement_sigma_px_source=sigma_source)
@@ -1197,6 +1197,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="image measurement sigma, pixels, where the GCP file has no `sigma_px` (default 1, "
                         "with a warning)")
     a.add_argument("--overwrite", action="store_true", help="write into a non-empty --out folder")
+    a.add_argument("--no-loo", action="store_true",
+                   help="skip the leave-one-out GCP residuals (closed form from the solved block: milliseconds "
+                        "per GCP)")
     a.add_argument("--variance-components", default="test", choices=("test", "always", "off"),
                    help="estimate the sigma of each observation group (each image's measurements, the GCP "
                         "coordinates, the priors) and reweight: `test` (default) where the data contradict the "

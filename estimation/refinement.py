@@ -358,11 +358,13 @@ def _solve_block(models, points, obs, form, sigmas, frame, use_points, group_sta
     values = gtsam.Values()
     ckeys = [gtsam.symbol("a", m) for m in range(M)]
     fgroup = []  # group of each factor: image m's measurements = m, GCP coordinates = M, priors = M + 1
+    fpoint = []  # the block point of each factor (-1: a correction prior)
     for m in range(M):
         values.insert(ckeys[m], np.zeros(k))
         if sigmas is not None:
             graph.add(sensor_prior_factor(ckeys[m], np.zeros(k), sigmas[m]))
             fgroup.append(M + 1)
+            fpoint.append(-1)
     role = points.role
     use = np.asarray(use_points, bool)
     gcp = np.flatnonzero(use & (role == "gcp"))
@@ -380,6 +382,7 @@ def _solve_block(models, points, obs, form, sigmas, frame, use_points, group_sta
             graph.add(gcp_prior_factor(pkey[i], frame, lon_deg=points.lon_deg[i], lat_deg=points.lat_deg[i],
                                        h_m=points.h_m[i], cov_enu_m2=C))
             fgroup.append(M)
+            fpoint.append(int(i))
     tie_est = np.zeros((0, 3))
     if tie.size and start is not None:
         for i in tie:
@@ -398,12 +401,13 @@ def _solve_block(models, points, obs, form, sigmas, frame, use_points, group_sta
     for p, m, c, r, s in zip(obs.point, obs.image, obs.col, obs.row, obs.sigma_px):
         if p in pkey:
             graph.add(sensor_factor(sensors[m], ckeys[m], [c, r], s, point_key=pkey[p]))
-            n_obs += 1
-            fgroup.append(m)
         elif p in fixed:
             graph.add(sensor_factor(sensors[m], ckeys[m], [c, r], s, point_m=fixed[p]))
-            n_obs += 1
-            fgroup.append(m)
+        else:
+            continue
+        n_obs += 1
+        fgroup.append(m)
+        fpoint.append(int(p))
     names = [f"image{m}.{COMPENSATION_NAMES[j]}" for m in range(M) for j in compensation_indices(form)]
     if start is not None:
         values = start
@@ -433,7 +437,64 @@ def _solve_block(models, points, obs, form, sigmas, frame, use_points, group_sta
     h, rows, wss = factor_leverages(graph, sol.values, ckeys)
     g = np.asarray(fgroup, int)
     G = M + 2
-    return out + ((np.bincount(g, wss, G), group_redundancy(h, rows, g, G), np.bincount(g, rows, G)), sol.values)
+    linear = _LinearizedBlock(graph, sol.values, ckeys, np.asarray(fpoint, int), cov)
+    return out + ((np.bincount(g, wss, G), group_redundancy(h, rows, g, G), np.bincount(g, rows, G)), sol.values,
+                  linear)
+
+
+@dataclass(frozen=True)
+class _LinearizedBlock:
+    """A solved compensation block kept for closed-form deletions: its graph and solution, the
+    correction keys, the block point of each factor (-1 for a correction prior) and the
+    corrections' covariance (the inverse of their information with every point eliminated)."""
+
+    graph: object
+    values: object
+    ckeys: list
+    factor_point: np.ndarray
+    cov: np.ndarray
+
+    def without_point(self, i: int):
+        """The corrections (M, k) had point ``i`` (its measurements and coordinate prior) been left
+        out: one Gauss-Newton step from the solution with its contribution removed from the
+        corrections' information and gradient (points eliminated, exact for a linear model).
+        None where the rest does not determine the corrections."""
+        M = len(self.ckeys)
+        k = self.cov.shape[0] // M
+        col = {key: m * k for m, key in enumerate(self.ckeys)}
+        fac = [self.graph.at(int(f)).linearize(self.values) for f in np.flatnonzero(self.factor_point == i)]
+        other = sorted({key for jf in fac for key in jf.keys() if key not in col})
+        n_a = M * k
+        off = {key: n_a + 3 * j for j, key in enumerate(other)}
+        rows = []
+        rhs = []
+        for jf in fac:
+            A, b = jf.jacobian()
+            Jrow = np.zeros((A.shape[0], n_a + 3 * len(other)))
+            c0 = 0
+            for key in jf.keys():
+                w = 3 if key in off else k
+                start = col[key] if key in col else off[key]
+                Jrow[:, start:start + w] = A[:, c0:c0 + w]
+                c0 += w
+            rows.append(Jrow)
+            rhs.append(-b)  # gtsam: error = |A dx - b|^2, b = -(whitened residual)
+        J = np.vstack(rows)
+        e = np.concatenate(rhs)
+        H, grad = J.T @ J, J.T @ e
+        Naa, ga = H[:n_a, :n_a], grad[:n_a]
+        if other:  # the point's own coordinates, eliminated (they appear in no other factor)
+            Hax, Hxx = H[:n_a, n_a:], H[n_a:, n_a:]
+            Naa = Naa - Hax @ np.linalg.solve(Hxx, Hax.T)
+            ga = ga - Hax @ np.linalg.solve(Hxx, grad[n_a:])
+        N_rest = np.linalg.inv(self.cov) - Naa
+        N_rest = 0.5 * (N_rest + N_rest.T)
+        ev = np.linalg.eigvalsh(N_rest)
+        if not ev[0] > 1e-10 * ev[-1]:
+            return None
+        delta = np.linalg.solve(N_rest, ga)
+        a = np.array([self.values.atVector(key) for key in self.ckeys])
+        return a + delta.reshape(M, k)
 
 
 def _gcp_residuals(models, points, obs, params, form):
@@ -598,8 +659,12 @@ def refine_compensation(
         None means no priors (then every image needs `MIN_GCPS[form]` GCPs).
     bias_sigma_m : float, optional
         Overrides ERR_BIAS for the default priors, metres.
-    leave_one_out : bool
-        Also compute the leave-one-out GCP residuals (one extra adjustment per GCP).
+    leave_one_out : bool or {"closed-form", "resolve"}
+        Also compute the leave-one-out GCP residuals (pixels): each GCP predicted from the
+        corrections of the others. True or "closed-form": from the solved block, each GCP's
+        contribution removed from the corrections' information and gradient (one small solve
+        per GCP, exact for a linear model; the tie points' linearisation is kept). "resolve":
+        one full adjustment per GCP (the cross-check; seconds per GCP on large blocks).
     refit : bool
         Where the correction cannot be folded into the RPC exactly, re-fit a
         cubic to the compensated model (`refit_compensated`).
@@ -660,11 +725,11 @@ def refine_compensation(
     def solve(scales, previous=None):  # warm-started from the previous weights' solution
         o, pt, s = scaled(scales)
         out = _solve_block(models, pt, o, form, s, frame, use, group_stats=True,
-                           start=None if previous is None else previous[0][-1])
-        return (out, *(np.array([a[:M].sum(), a[M], a[M + 1]]) for a in out[-2]))
+                           start=None if previous is None else previous[0][7])
+        return (out, *(np.array([a[:M].sum(), a[M], a[M + 1]]) for a in out[6]))
 
     state, first, comps = _vce.estimate(solve, groups, mode=variance_components, report_only=[2])
-    params, cov, tie, tie_est, _, iters, _, _ = state[0]
+    params, cov, tie, tie_est, _, iters, _, _, linear = state[0]
     cov_apriori = first[0][1]
     vf, dof = first[0][4]
     scales = np.array([c.factor if c.applied else 1.0 for c in comps])
@@ -685,18 +750,25 @@ def refine_compensation(
     before, _ = _gcp_residuals(models, points, obs, zero, form)
     after, _ = _gcp_residuals(models, points, obs, params, form)
     loo = None
+    if leave_one_out not in (True, False, "closed-form", "resolve"):
+        raise ValueError(f"`leave_one_out` must be True, False, 'closed-form' or 'resolve', got {leave_one_out!r}")
     if leave_one_out:
         gcps = np.flatnonzero(points.role == "gcp")
         if gcps.size >= 2 or (gcps.size >= 1 and sig is not None):
             res = []
             for g in gcps:
-                use_g = use.copy()
-                use_g[g] = False
-                keep = obs.point != g
-                try:
-                    p_g, *_ = _solve_block(models, points_w, obs_w.subset(keep), form, sig_w, frame, use_g)
-                except (RankDeficiencyError, ValueError):
-                    continue
+                if leave_one_out == "resolve":
+                    use_g = use.copy()
+                    use_g[g] = False
+                    keep = obs.point != g
+                    try:
+                        p_g, *_ = _solve_block(models, points_w, obs_w.subset(keep), form, sig_w, frame, use_g)
+                    except (RankDeficiencyError, ValueError):
+                        continue
+                else:
+                    p_g = linear.without_point(int(g))
+                    if p_g is None:
+                        continue
                 one = obs.subset(obs.point == g)
                 for m, c, r in zip(one.image, one.col, one.row):
                     cc, rr = compensated_project(models[m], p_g[m], form, points.lon_deg[g], points.lat_deg[g],

@@ -265,3 +265,15 @@ def test_refine_errors_name_the_problem(tmp_path, capsys):
     bad.write_text('{"type": "FeatureCollection", "features": [{"geometry": {"type": "Point", "coordinates": [1, 2, 3]}, "properties": {}}]}')
     assert main(["refine", rpc, "--gcps", str(bad), "--out", str(tmp_path)]) == 2
     assert "feature 0" in capsys.readouterr().err
+
+
+def test_refine_no_loo(tmp_path):
+    import json
+
+    rpc = str(rpc_path("orthority_qb02_basic1b_geotiff_rpc.json"))
+    gcps = str(rpc_path("orthority_qb02_basic1b_gcps.geojson"))
+    assert main(["refine", rpc, "--gcps", gcps, "--no-loo", "--out", str(tmp_path / "a")]) == 0
+    assert main(["refine", rpc, "--gcps", gcps, "--out", str(tmp_path / "b")]) == 0
+    a, b = (json.loads((tmp_path / x / "report.json").read_text()) for x in "ab")
+    assert a["loo_rms_px"] is None and b["loo_rms_px"] > b["gcp_rms_px_after"]
+    assert a["parameters"] == b["parameters"]

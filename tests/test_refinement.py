@@ -198,3 +198,29 @@ def test_bad_block_input_names_the_point_and_image():
     BlockPoints(("G1", "G2", "C1"), [0, 0, 0], [0, 0, 0], [0, 0, 0], ["gcp", "gcp", "check"], C)
     with pytest.raises(ValueError, match=r"point 2 is measured twice in image 1 \(observations 1 and 3\)"):
         BlockObservations([0, 2, 1, 2], [1, 1, 1, 1], [1.0, 2, 3, 4], [1.0, 2, 3, 4], 0.5)
+
+
+def test_closed_form_leave_one_out_matches_the_shift_average_and_the_re_solves():
+    """One image, exact GCPs, shift, no priors: the shift without GCP g is the mean residual of
+    the others, so g's leave-one-out residual is r_g - mean(r_others) (a closed form nobody here
+    wrote down in code). On the tri-stereo block with tie points and affine corrections the
+    closed form (one small solve per GCP) equals one full re-adjustment per GCP."""
+    from studies.scenes import rpc_block
+
+    truth = read_rpc(rpc_path("s2p_phr1a_calanques1_RPC.XML"))
+    rng = np.random.default_rng(8)
+    pts, obs = rpc_block([truth], rng, n_gcp=7, n_check=0, n_tie=0, sigma_px=0.5)
+    vendor = biased_rpc(truth, np.array([3.0, -2.0]))
+    r = refine_compensation([vendor], pts, obs, form="shift", prior_sigmas_px=None, leave_one_out=True)
+    res0 = r.gcp_residuals_before_px  # residuals with no correction: the shift moves all of them alike
+    n = len(res0)
+    loo = np.array([res0[g] - (res0.sum(axis=0) - res0[g]) / (n - 1) for g in range(n)])
+    assert r.loo_rms_px == pytest.approx(float(np.sqrt(np.mean(np.sum(loo**2, axis=1)))), rel=1e-9)
+    # tri-stereo, tie points, GCPs with covariances, affine: closed form against the re-solves
+    tri = [read_rpc(rpc_path(f"s2p_phr1a_calanques{i}_RPC.XML")) for i in (1, 2, 3)]
+    pts, obs = rpc_block(tri, rng, n_gcp=6, n_check=4, n_tie=30, sigma_px=0.5)
+    vendor = [biased_rpc(m, s) for m, s in zip(tri, rng.normal(0.0, 10.0, (3, 2)))]
+    a = refine_compensation(vendor, pts, obs, form="affine", leave_one_out="closed-form")
+    b = refine_compensation(vendor, pts, obs, form="affine", leave_one_out="resolve")
+    assert a.loo_rms_px > a.gcp_rms_px_after
+    assert a.loo_rms_px == pytest.approx(b.loo_rms_px, rel=1e-5)

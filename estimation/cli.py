@@ -305,11 +305,16 @@ def _cmd_intersect(args) -> int:
         "n_obs": r.n_obs, "angle_deg": r.angle_deg, "rms_px": rms, "status": r.status,
         "message": [INTERSECTION_STATUS[int(k)] for k in r.status],
     }
+    pv = r.p_value
+    flagged = pv < args.alpha
+    cols |= {"chi2": np.where(r.ok, r.chi2, np.nan), "dof": r.dof, "p_value": pv,
+             "flag": [f"residuals fail their chi-square test (p = {p:.2g} < {args.alpha:g}): a blunder, a wrong "
+                      "model or image order, or sigmas too small" if f else "" for p, f in zip(pv, flagged)]}
     out = args.out
     if out and out.lower().endswith((".geojson", ".json")):
         feats = []
         for k in range(len(ids)):
-            props = {n: (v[k] if n in ("point_id", "message") else (int(v[k]) if n in ("n_obs", "status") else
+            props = {n: (v[k] if n in _TEXT else (int(v[k]) if n in _INTS else
                      (None if not np.isfinite(v[k]) else float(v[k])))) for n, v in cols.items()}
             geom = None if r.status[k] else {"type": "Point", "coordinates": [float(r.lon_deg[k]), float(r.lat_deg[k]), float(r.h_m[k])]}
             feats.append({"type": "Feature", "geometry": geom, "properties": props})
@@ -320,14 +325,22 @@ def _cmd_intersect(args) -> int:
             w = csv.writer(f, lineterminator="\n")
             w.writerow(list(cols))
             for k in range(len(ids)):
-                w.writerow([v[k] if n in ("point_id", "message") else (int(v[k]) if n in ("n_obs", "status") else repr(float(v[k])))
+                w.writerow([v[k] if n in _TEXT else (int(v[k]) if n in _INTS else repr(float(v[k])))
                             for n, v in cols.items()])
     bad = int((r.status != 0).sum())
     heights = "h_m above the WGS84 ellipsoid" + ("; H_egm96_m above the EGM96 geoid" if out_datum == "egm96" else "")
     print(f"intersected {len(ids) - bad} of {len(ids)} point(s); a-posteriori variance factor "
           f"{r.variance_factor:.3f} (1 when the pixel sigmas are right); covariances in m^2, east/north/up at each point; "
           f"{heights}", file=sys.stderr)
-    return 1 if bad else 0
+    if flagged.any():
+        worst = np.flatnonzero(flagged)[np.argsort(pv[flagged])][:5]
+        print(f"sensorgraph: warning: {int(flagged.sum())} point(s) fail the chi-square test of their residuals "
+              f"(p < {args.alpha:g}; column flag), e.g. " + ", ".join(f"{ids[k]} (rms {rms[k]:.3g} px)" for k in worst)
+              + ": a blunder, a wrong model or image order, or sigmas too small", file=sys.stderr)
+    return 1 if bad or flagged.any() else 0
+
+
+_TEXT, _INTS = ("point_id", "message", "flag"), ("n_obs", "status", "dof")
 
 
 def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma_px: float | None = None):
@@ -1150,13 +1163,17 @@ def build_parser() -> argparse.ArgumentParser:
         description="Space intersection. Measurements: CSV with columns point_id, image (0-based index into the "
         "--rpc list), col_px, row_px and optionally sigma_px (pixels, (0, 0) = centre of the top-left pixel). "
         "Output: lon_deg, lat_deg (WGS84), h_m (above the ellipsoid), sigmas and covariance terms in metres "
-        "(east/north/up at each point), the intersection angle, residual RMS and a status per point. Exit status 1 "
-        "when some points could not be intersected (their rows say why).",
+        "(east/north/up at each point), the intersection angle, residual RMS, a status per point, and the "
+        "chi-square test of each point's residuals (chi2, dof, p_value, flag). Exit status 1 when some points "
+        "could not be intersected or fail the test (their rows say why).",
     )
     a.add_argument("--rpc", action="append", required=True, help="RPC file of an image; repeat, in image order")
     a.add_argument("--csv", required=True, help="measurements CSV (see above)")
     a.add_argument("--sigma-px", type=_positive(float), default=1.0,
                    help="pixel sigma when the CSV has no sigma_px (default 1)")
+    a.add_argument("--alpha", type=_probability, default=0.001,
+                   help="significance of the per-point chi-square test of the residuals (default 0.001): points "
+                        "that fail it are flagged (column flag) and the exit status is 1")
     a.add_argument("--min-angle-deg", type=float, default=1.0,
                    help="refuse points whose rays meet at less than this, degrees (default 1)")
     a.add_argument("--out", help="output .csv or .geojson (default: CSV on standard output)")

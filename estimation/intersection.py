@@ -142,6 +142,19 @@ class IntersectionResult:
         """(N,) bool, status == 0."""
         return self.status == 0
 
+    @property
+    def p_value(self) -> np.ndarray:
+        """(N,) chi-square test of each point's residuals against the given pixel sigmas:
+        P(chi2(dof) >= chi2). Small values: a blunder, a wrong model or image order, or sigmas
+        too small. NaN where the point failed or has no redundancy (dof 0: seen twice gives
+        dof 1)."""
+        from scipy.stats import chi2 as _chi2
+
+        ok = self.ok & (self.dof > 0)
+        out = np.full(self.chi2.shape, np.nan)
+        out[ok] = _chi2.sf(self.chi2[ok], self.dof[ok])
+        return out
+
 
 # --------------------------------------------------------------------- inputs
 @dataclass(frozen=True)

@@ -277,3 +277,33 @@ def test_refine_no_loo(tmp_path):
     a, b = (json.loads((tmp_path / x / "report.json").read_text()) for x in "ab")
     assert a["loo_rms_px"] is None and b["loo_rms_px"] > b["gcp_rms_px_after"]
     assert a["parameters"] == b["parameters"]
+
+
+def test_intersect_flags_points_whose_residuals_fail_their_test(tmp_path, capsys):
+    """300 tri-stereo points with 0.5 px noise (stated), 10 of them with a 30 px blunder in one
+    image: the 10 are flagged (p < 0.001), at most 2 of the 290 good ones (0.3 expected); with
+    the RPC files in the wrong order nearly every point is flagged. Exit status 1 with a flag."""
+    from studies.scenes import rpc_scene
+
+    models = [read_rpc(f) for f in TRI]
+    rng = np.random.default_rng(31)
+    n = 300
+    sc = rpc_scene(models, n, rng)
+    col = sc.col + rng.normal(0, 0.5, sc.col.shape)
+    row = sc.row + rng.normal(0, 0.5, sc.row.shape)
+    bl = rng.choice(n, 10, replace=False)
+    col[bl, rng.integers(0, 3, 10)] += 30.0
+    f = tmp_path / "meas.csv"
+    f.write_text("point_id,image,col_px,row_px,sigma_px\n" + "".join(
+        f"p{i},{m},{float(col[i, m])!r},{float(row[i, m])!r},0.5\n" for i in range(n) for m in range(3)))
+    out = tmp_path / "p.csv"
+    assert main(["intersect", *sum((["--rpc", r] for r in TRI), []), "--csv", str(f), "--out", str(out)]) == 1
+    rows = _csv(out.read_text())
+    flagged = {int(r["point_id"][1:]) for r in rows if r["flag"]}
+    assert set(bl.tolist()) <= flagged and len(flagged - set(bl.tolist())) <= 2, flagged
+    assert all(r["status"] == "0" and r["dof"] == "3" for r in rows)
+    assert "fail the chi-square test" in capsys.readouterr().err
+    wrong = [TRI[1], TRI[0], TRI[2]]
+    main(["intersect", *sum((["--rpc", r] for r in wrong), []), "--csv", str(f), "--out", str(tmp_path / "w.csv")])
+    rows = _csv((tmp_path / "w.csv").read_text())
+    assert sum(bool(r["flag"]) or r["status"] != "0" for r in rows) >= 0.95 * n

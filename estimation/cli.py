@@ -525,14 +525,23 @@ def _check_measurement_columns(path, fieldnames, n_images) -> None:
 
 
 def check_ground_domain(models, pts, obs, files, *, limit: float = 1.5) -> None:
-    """Refuse ground points far outside the ground box of an RPC that measures them.
+    """Refuse ground points far outside the ground box of an RPC that measures them, and
+    measurements far outside their image.
 
     A point whose normalised longitude, latitude or height (RPC00B offsets and scales) exceeds
     ``limit`` in an image it is measured in lies outside the region the vendor fitted the
     polynomials to: its projection there is an extrapolation, not a measurement model.
     """
     for k, m in enumerate(models):
-        sel = obs.point[obs.image == k]
+        here = obs.image == k
+        u_px = np.column_stack([(obs.col[here] - m.samp_off) / m.samp_scale, (obs.row[here] - m.line_off) / m.line_scale])
+        far = np.flatnonzero(np.abs(u_px).max(axis=1) > limit)
+        if far.size:
+            j = far[0]
+            raise CLIError(f"point {pts.ids[obs.point[here][j]]!r}: its measurement in image {k} ({files[k]}), col "
+                           f"{obs.col[here][j]:.6g}, row {obs.row[here][j]:.6g} px, is outside that image (more than "
+                           f"{limit} half-widths from its centre); {len(far)} measurement(s) like it")
+        sel = obs.point[here]
         known = sel[pts.role[sel] != "tie"]
         if not known.size:
             continue
@@ -632,6 +641,12 @@ def _compensation_report(r, files) -> dict:
         "variance_components": [{**c.as_dict(), "group": _image_names(c.group, files)}
                                 for c in r.variance_components],
         "prior_conflicts": [{**t.as_dict(), "group": _image_names(t.group, files)} for t in r.prior_conflicts],
+        "gcp_tests": {"note": "each GCP against the corrections of the others: its measurements predicted at its "
+                              "surveyed coordinates, statistic = whitened squared prediction error (chi2(dof) when it "
+                              "fits), p_value of the F test against the variance factor of the rest; residuals_px "
+                              "are projected - measured per image with the final corrections; rejected GCPs were "
+                              "left out of the adjustment",
+                      "gcps": [t.as_dict() for t in r.gcp_tests]},
     }
     return sec
 
@@ -760,6 +775,16 @@ def _refine_html(report, r, check, args, out) -> dict:
                 for e in report["parameters"] for n, v in e.items() if n != "image"]
         sections.append({"title": "Adjusted corrections", "note": f"Sigmas: {report.get('covariance_basis', '')}",
                          "columns": ["image", "parameter", "value (px)", "sd (px)", "prior sd (px)"], "rows": rows})
+    if getattr(r, "gcp_tests", None):
+        rows = [{"GCP": t.id, "images": " ".join(map(str, t.images.tolist())),
+                 "residual RMS (px)": f"{np.sqrt(np.mean(np.sum(t.residuals_px**2, axis=1))):.3g}",
+                 "statistic": f"{t.statistic:.3g}", "dof": str(t.dof), "p_value": f"{t.p_value:.2g}",
+                 "rejected": "yes" if t.rejected else ""} for t in r.gcp_tests]
+        sections.append({"title": "GCPs", "note": "Each GCP tested against the corrections of the others "
+                         "(F test against the variance factor of the rest; rejected GCPs were left out as "
+                         "blunders). Residuals: projected - measured with the final corrections.",
+                         "columns": ["GCP", "images", "residual RMS (px)", "statistic", "dof", "p_value", "rejected"],
+                         "rows": rows})
     if report.get("refined_models"):
         sections.append({"title": "Models written", "note": "", "columns": ["image", "file", "note"],
                          "rows": [{"image": Path(e["image"]).name, "file": Path(e.get("file") or "").name,

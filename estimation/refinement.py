@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
+from scipy.stats import f as _f_dist
 
 from factors import (
     COMPENSATION_NAMES,
@@ -56,6 +57,7 @@ __all__ = [
     "BlockObservations",
     "CheckPointStats",
     "CompensationResult",
+    "GCPTest",
     "GroundPolynomialResult",
     "MIN_GCPS",
     "DEFAULT_BIAS_SIGMA_M",
@@ -234,6 +236,47 @@ class CheckPointStats:
 
 
 @dataclass(frozen=True)
+class GCPTest:
+    """The outlier test of one GCP against the corrections estimated from the others.
+
+    Attributes
+    ----------
+    id : str
+    statistic : float
+        T = d' S^-1 d of its measurements predicted at its surveyed coordinates
+        (`_LinearizedBlock.deleted_test`), whitened with the final weights; chi2(dof)
+        when it fits and the weights are right.
+    dof : int
+        Its measurement rows (2 per image).
+    p_value : float
+        Of the externally studentised test: (T / dof) / s2 ~ F(dof, r - dof), s2 the
+        variance factor of the rest of the block (sum of squares minus T over the rest of
+        the redundancy r), so neither a wrong sigma scale nor the blunder itself (through
+        the estimated variance components) hides it. NaN: not testable.
+    residuals_px : (n, 2) ndarray
+        Projected - measured (col, row) in each image it is measured in, pixels, with the
+        final corrections (for a rejected GCP: the corrections without it).
+    images : (n,) ndarray of int
+    rejected : bool
+        Left out of the adjustment as a blunder.
+    """
+
+    id: str
+    statistic: float
+    dof: int
+    p_value: float
+    residuals_px: np.ndarray
+    images: np.ndarray
+    rejected: bool = False
+
+    def as_dict(self) -> dict:
+        """JSON-ready."""
+        return {"id": self.id, "statistic": self.statistic, "dof": self.dof, "p_value": self.p_value,
+                "rejected": self.rejected, "images": self.images.tolist(),
+                "residuals_px": np.round(self.residuals_px, 6).tolist()}
+
+
+@dataclass(frozen=True)
 class CompensationResult:
     """Outcome of `refine_compensation`.
 
@@ -287,7 +330,9 @@ class CompensationResult:
     prior_conflicts : tuple of PriorConflict
         Per image, its corrections against their prior (empty without priors).
     warnings : tuple of str
-        One line each: weak datum, contradicted sigmas, prior-data conflict.
+        One line each: weak datum, contradicted sigmas, prior-data conflict, rejected GCPs.
+    gcp_tests : tuple of GCPTest
+        Every GCP's outlier test against the others (the rejected ones included, flagged).
     """
 
     form: str
@@ -314,6 +359,7 @@ class CompensationResult:
     prior_sigma_px: np.ndarray | None = None
     prior_conflicts: tuple = ()
     warnings: tuple = ()
+    gcp_tests: tuple = ()
 
 
 def _rms(res):
@@ -454,47 +500,82 @@ class _LinearizedBlock:
     factor_point: np.ndarray
     cov: np.ndarray
 
-    def without_point(self, i: int):
-        """The corrections (M, k) had point ``i`` (its measurements and coordinate prior) been left
-        out: one Gauss-Newton step from the solution with its contribution removed from the
-        corrections' information and gradient (points eliminated, exact for a linear model).
-        None where the rest does not determine the corrections."""
+    def _deletion(self, i: int):
+        """Point ``i``'s factors linearised at the solution, and the corrections' step and
+        covariance had they been left out: (delta (M k,), C_rest (M k, M k), obs rows'
+        Jacobians wrt the corrections A (r, M k) and the point B (r, 3) or None, their whitened
+        residuals e (r,), the point's whitened prior Jacobian Lp (3, 3) and residual ep (3,)
+        or None); None where the rest does not determine the corrections."""
         M = len(self.ckeys)
         k = self.cov.shape[0] // M
-        col = {key: m * k for m, key in enumerate(self.ckeys)}
-        fac = [self.graph.at(int(f)).linearize(self.values) for f in np.flatnonzero(self.factor_point == i)]
-        other = sorted({key for jf in fac for key in jf.keys() if key not in col})
         n_a = M * k
-        off = {key: n_a + 3 * j for j, key in enumerate(other)}
-        rows = []
-        rhs = []
-        for jf in fac:
-            A, b = jf.jacobian()
-            Jrow = np.zeros((A.shape[0], n_a + 3 * len(other)))
+        col = {key: m * k for m, key in enumerate(self.ckeys)}
+        A_rows, B_rows, e_rows, Lp, ep = [], [], [], None, None
+        for f in np.flatnonzero(self.factor_point == i):
+            jf = self.graph.at(int(f)).linearize(self.values)
+            J, b = jf.jacobian()
+            keys = list(jf.keys())
+            if not any(key in col for key in keys):  # the point's coordinate prior
+                Lp, ep = J, -b
+                continue
+            Ar = np.zeros((J.shape[0], n_a))
+            Br = None
             c0 = 0
-            for key in jf.keys():
-                w = 3 if key in off else k
-                start = col[key] if key in col else off[key]
-                Jrow[:, start:start + w] = A[:, c0:c0 + w]
-                c0 += w
-            rows.append(Jrow)
-            rhs.append(-b)  # gtsam: error = |A dx - b|^2, b = -(whitened residual)
-        J = np.vstack(rows)
-        e = np.concatenate(rhs)
-        H, grad = J.T @ J, J.T @ e
-        Naa, ga = H[:n_a, :n_a], grad[:n_a]
-        if other:  # the point's own coordinates, eliminated (they appear in no other factor)
-            Hax, Hxx = H[:n_a, n_a:], H[n_a:, n_a:]
+            for key in keys:
+                if key in col:
+                    Ar[:, col[key]:col[key] + k] = J[:, c0:c0 + k]
+                    c0 += k
+                else:
+                    Br = J[:, c0:c0 + 3]
+                    c0 += 3
+            A_rows.append(Ar)
+            B_rows.append(Br)
+            e_rows.append(-b)  # gtsam: error = |J dx - b|^2, b = -(whitened residual)
+        A, e = np.vstack(A_rows), np.concatenate(e_rows)
+        B = None if B_rows[0] is None else np.vstack(B_rows)
+        # the point's contribution to the corrections' information and gradient, its own coordinates
+        # eliminated (they appear in no other factor)
+        Naa, ga = A.T @ A, A.T @ e
+        if B is not None:
+            Hxx, Hax, gx = B.T @ B + Lp.T @ Lp, A.T @ B, B.T @ e + Lp.T @ ep
             Naa = Naa - Hax @ np.linalg.solve(Hxx, Hax.T)
-            ga = ga - Hax @ np.linalg.solve(Hxx, grad[n_a:])
+            ga = ga - Hax @ np.linalg.solve(Hxx, gx)
         N_rest = np.linalg.inv(self.cov) - Naa
         N_rest = 0.5 * (N_rest + N_rest.T)
         ev = np.linalg.eigvalsh(N_rest)
         if not ev[0] > 1e-10 * ev[-1]:
             return None
-        delta = np.linalg.solve(N_rest, ga)
+        C_rest = np.linalg.inv(N_rest)
+        return C_rest @ ga, C_rest, A, B, e, Lp, ep
+
+    def without_point(self, i: int):
+        """The corrections (M, k) had point ``i`` (its measurements and coordinate prior) been left
+        out: one Gauss-Newton step from the solution with its contribution removed from the
+        corrections' information and gradient (points eliminated, exact for a linear model).
+        None where the rest does not determine the corrections."""
+        d = self._deletion(i)
+        if d is None:
+            return None
         a = np.array([self.values.atVector(key) for key in self.ckeys])
-        return a + delta.reshape(M, k)
+        return a + d[0].reshape(a.shape)
+
+    def deleted_test(self, i: int):
+        """The outlier test of point ``i`` (a GCP) against the corrections of the others:
+        its measurements predicted at its surveyed coordinates with the corrections estimated
+        without it, T = d' S^-1 d with S = I + A C_rest A' + B Lambda^-1 B' (whitened: the
+        measurement noise, the other GCPs' corrections, its own survey error). T ~ chi2(dof),
+        dof = its measurement rows, when it fits (independent of its own noise: a blunder
+        cannot hide in the fit). Returns (T, dof) or None (undetermined without it)."""
+        d = self._deletion(i)
+        if d is None:
+            return None
+        delta, C_rest, A, B, e, Lp, ep = d
+        r = e + A @ delta  # at the corrections without it ...
+        S = np.eye(e.size) + A @ C_rest @ A.T
+        if B is not None:  # ... and at its surveyed coordinates, with their covariance
+            r = r - B @ np.linalg.solve(Lp, ep)
+            S = S + B @ np.linalg.solve(Lp.T @ Lp, B.T)
+        return float(r @ np.linalg.solve(S, r)), int(e.size)
 
 
 def _gcp_residuals(models, points, obs, params, form):
@@ -633,6 +714,32 @@ def refit_compensated(model: RPCModel, params, form: str, *, n_layers: int = 7, 
     return dataclasses.replace(fit.model, err_bias=model.err_bias, err_rand=model.err_rand), float(fit.rms_check_px)
 
 
+def _compensation_solve(models, points, obs, form, sig, frame, variance_components):
+    """The block adjusted with variance components (`estimation.variance_components.estimate`):
+    returns (final state, first state, components, scaled, use) with ``scaled(scales)`` the
+    inputs with each group's assumed covariance times its scale and ``use`` the points taken
+    into the adjustment."""
+    M = len(models)
+    use = (points.role != "check") & np.isin(np.arange(len(points.ids)), obs.point)  # unobserved points add nothing
+    # the images' measurements pooled: images that share their tie points separate their sigmas
+    # poorly (per-image factors on tri-stereo blocks scattered 4 sd beyond their reported sd)
+    groups = ["image measurements", "GCP coordinates", "correction priors"]
+
+    def scaled(scales):  # the inputs with group g's assumed covariance times scales[g]
+        o = dataclasses.replace(obs, sigma_px=obs.sigma_px * np.sqrt(scales[0]))
+        pt = dataclasses.replace(points, cov_enu_m2=points.cov_enu_m2 * scales[1])
+        return o, pt, (None if sig is None else sig * np.sqrt(scales[2]))
+
+    def solve(scales, previous=None):  # warm-started from the previous weights' solution
+        o, pt, s = scaled(scales)
+        out = _solve_block(models, pt, o, form, s, frame, use, group_stats=True,
+                           start=None if previous is None else previous[0][7])
+        return (out, *(np.array([a[:M].sum(), a[M], a[M + 1]]) for a in out[6]))
+
+    state, first, comps = _vce.estimate(solve, groups, mode=variance_components, report_only=[2])
+    return state, first, comps, scaled, use
+
+
 def refine_compensation(
     models: Sequence[RPCModel],
     points: BlockPoints,
@@ -644,6 +751,7 @@ def refine_compensation(
     leave_one_out: bool = True,
     refit: bool = True,
     variance_components: str = "test",
+    snooping_alpha: float | None = 0.001,
 ) -> CompensationResult:
     """Image-space bias compensation of a block of RPC images, with GCPs, tie and check points.
 
@@ -677,6 +785,14 @@ def refine_compensation(
         priors are never reweighted: each image's corrections are tested against them
         (`prior_conflicts`, a warning where they conflict). The leave-one-out and
         check-point numbers use the final weights.
+    snooping_alpha : float or None
+        GCP screening: each GCP is tested against the corrections of the others
+        (`GCPTest`: its measurements predicted at its surveyed coordinates, an F test
+        against the variance factor of the rest);
+        while the worst has p < ``snooping_alpha`` and is 1000 times less likely than the
+        next, it is left out and the block re-adjusted (at most half the GCPs; with two
+        GCPs, or two equally bad, it is flagged, not located). None: no screening (the
+        tests are still reported).
 
     Returns
     -------
@@ -711,24 +827,55 @@ def refine_compensation(
         sig = np.broadcast_to(np.asarray(prior_sigmas_px, float), (M, k)).copy()
     if variance_components not in _vce.MODES:
         raise ValueError(f"`variance_components` must be one of {', '.join(_vce.MODES)}, got {variance_components!r}")
+    if snooping_alpha is not None and not 0.0 < snooping_alpha < 1.0:
+        raise ValueError(f"`snooping_alpha` must be in (0, 1) or None, got {snooping_alpha!r}")
     frame = _frame_for(models)
-    use = points.role != "check"
-    # the images' measurements pooled: images that share their tie points separate their sigmas
-    # poorly (per-image factors on tri-stereo blocks scattered 4 sd beyond their reported sd)
-    groups = ["image measurements", "GCP coordinates", "correction priors"]
-
-    def scaled(scales):  # the inputs with group g's assumed covariance times scales[g]
-        o = dataclasses.replace(obs, sigma_px=obs.sigma_px * np.sqrt(scales[0]))
-        pt = dataclasses.replace(points, cov_enu_m2=points.cov_enu_m2 * scales[1])
-        return o, pt, (None if sig is None else sig * np.sqrt(scales[2]))
-
-    def solve(scales, previous=None):  # warm-started from the previous weights' solution
-        o, pt, s = scaled(scales)
-        out = _solve_block(models, pt, o, form, s, frame, use, group_stats=True,
-                           start=None if previous is None else previous[0][7])
-        return (out, *(np.array([a[:M].sum(), a[M], a[M + 1]]) for a in out[6]))
-
-    state, first, comps = _vce.estimate(solve, groups, mode=variance_components, report_only=[2])
+    all_gcps = np.flatnonzero(points.role == "gcp")
+    points_all, obs_all = points, obs
+    rejected, tests, screening = [], {}, []
+    while True:
+        # rejected GCPs leave the block: unobserved points without a role in it
+        role = points_all.role.copy()
+        role[rejected] = "tie"
+        points = dataclasses.replace(points_all, role=role)
+        obs = obs_all.subset(~np.isin(obs_all.point, rejected))
+        state, first, comps, scaled, use = _compensation_solve(models, points, obs, form, sig, frame,
+                                                               variance_components)
+        linear = state[0][8]
+        vf_f, dof_f = state[0][4]
+        sse = vf_f * dof_f  # whitened sum of squares with the final weights
+        active = [int(g) for g in all_gcps if g not in rejected]
+        for g in active:
+            t = linear.deleted_test(g)
+            if t is None or dof_f - t[1] < 1:
+                tests[g] = (np.nan if t is None else t[0], 0 if t is None else t[1], np.nan)
+                continue
+            # externally studentised: the scale from the rest of the block (sum of squares without the
+            # GCP = total - its statistic), so a blunder inflates neither its own test nor the
+            # estimated sigma it is judged by (variance components estimated with it in)
+            s2 = max(sse - t[0], 0.0) / (dof_f - t[1])
+            tests[g] = (t[0], t[1], float(_f_dist.sf(t[0] / t[1] / max(s2, 1e-300), t[1], dof_f - t[1])))
+        if snooping_alpha is None:
+            break
+        cand = sorted((tests[g][2], g) for g in active if np.isfinite(tests[g][2]))
+        if not cand or cand[0][0] >= snooping_alpha:
+            break
+        p0, worst = cand[0]
+        ids = [points_all.ids[g] for _, g in cand if _ < snooping_alpha]
+        if len(active) <= 2 or (len(cand) > 1 and np.log(max(cand[1][0], 1e-300)) - np.log(max(p0, 1e-300))
+                                < np.log(1000.0)):
+            screening.append(f"GCP blunder detected but not located: {', '.join(map(repr, ids[:5]))} fail their "
+                             f"test against the others (p = {p0:.2g}) and cannot be told apart; check their "
+                             "coordinates and measurements")
+            break
+        if len(rejected) + 1 > len(all_gcps) // 2:
+            screening.append(f"more than half the GCPs fail their test against the others ({', '.join(map(repr, ids[:5]))}"
+                             "): a wrong model, image order, coordinate system or datum rather than blunders")
+            break
+        rejected.append(worst)
+        screening.append(f"GCP {points_all.ids[worst]!r} rejected as a blunder: its measurements are "
+                         f"{tests[worst][0]:.1f} against the corrections of the others (chi2({tests[worst][1]}), "
+                         f"p = {p0:.2g} < {snooping_alpha:g}); left out of the adjustment")
     params, cov, tie, tie_est, _, iters, _, _, linear = state[0]
     cov_apriori = first[0][1]
     vf, dof = first[0][4]
@@ -745,7 +892,8 @@ def refine_compensation(
     if sig is not None:
         conflicts = tuple(prior_conflict(f"image {m} corrections", params[m], np.zeros(k), np.diag(sig_w[m] ** 2),
                                          cov[m * k:(m + 1) * k, m * k:(m + 1) * k]) for m in range(M))
-    warnings = _compensation_warnings(points, obs, use, comps, conflicts, M)
+    warnings = _compensation_warnings(points, obs, use, comps, conflicts, M) + tuple(screening)
+    gcp_tests = _gcp_tests(models, points_all, obs_all, params, form, all_gcps, tests, rejected)
     zero = np.zeros((M, k))
     before, _ = _gcp_residuals(models, points, obs, zero, form)
     after, _ = _gcp_residuals(models, points, obs, params, form)
@@ -791,7 +939,25 @@ def refine_compensation(
         variance_factor=vf, iterations=iters, frame=frame, param_names=tuple(COMPENSATION_NAMES[j] for j in idx),
         refit_rms_px=np.array(refit_rms), dof=int(dof), variance_components=comps, cov_params_a_priori=cov_apriori,
         covariance_basis=basis, prior_sigma_px=sig_w, prior_conflicts=conflicts, warnings=warnings,
+        gcp_tests=gcp_tests,
     )
+
+
+def _gcp_tests(models, points, obs, params, form, gcps, tests, rejected) -> tuple:
+    """`GCPTest` per GCP: its test (from the round it was last tested in) and its residuals with
+    the final corrections."""
+    out = []
+    for g in gcps:
+        sel = obs.point == g
+        res = np.zeros((int(sel.sum()), 2))
+        for j, (m, c, r) in enumerate(zip(obs.image[sel], obs.col[sel], obs.row[sel])):
+            cc, rr = compensated_project(models[m], params[m], form, points.lon_deg[g], points.lat_deg[g],
+                                         points.h_m[g])
+            res[j] = float(cc) - c, float(rr) - r
+        T, dof, p = tests.get(int(g), (np.nan, 0, np.nan))
+        out.append(GCPTest(points.ids[g], float(T), int(dof), float(p), res, obs.image[sel].copy(),
+                           bool(g in rejected)))
+    return tuple(out)
 
 
 def _compensation_warnings(points, obs, use, comps, conflicts, M) -> tuple:

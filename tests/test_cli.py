@@ -307,3 +307,32 @@ def test_intersect_flags_points_whose_residuals_fail_their_test(tmp_path, capsys
     main(["intersect", *sum((["--rpc", r] for r in wrong), []), "--csv", str(f), "--out", str(tmp_path / "w.csv")])
     rows = _csv((tmp_path / "w.csv").read_text())
     assert sum(bool(r["flag"]) or r["status"] != "0" for r in rows) >= 0.95 * n
+
+
+def test_refine_rejects_a_gcp_blunder_and_reports_every_gcp(tmp_path, capsys):
+    """The real QuickBird GCPs with a 40 px blunder added to one: refine rejects it (warning on
+    stderr and in the reports), the shift is the one from the four others, and report.json and
+    report.html list every GCP with its residuals and test."""
+    import json
+
+    rpc = str(rpc_path("orthority_qb02_basic1b_geotiff_rpc.json"))
+    d = json.loads(rpc_path("orthority_qb02_basic1b_gcps.geojson").read_text())
+    d["features"][3]["properties"]["ji"][0] += 40.0
+    bad_id = d["features"][3]["properties"].get("id")
+    g = tmp_path / "g.geojson"
+    g.write_text(json.dumps(d))
+    assert main(["refine", rpc, "--gcps", str(g), "--out", str(tmp_path / "o")]) == 0
+    err = capsys.readouterr().err
+    rep = json.loads((tmp_path / "o" / "report.json").read_text())
+    gcps = rep["gcp_tests"]["gcps"]
+    assert len(gcps) == 5 and [x["rejected"] for x in gcps] == [False, False, False, True, False]
+    assert "rejected as a blunder" in err and any("rejected as a blunder" in w for w in rep["warnings"])
+    if bad_id is not None:
+        assert gcps[3]["id"] == bad_id
+    del d["features"][3]
+    g.write_text(json.dumps(d))
+    assert main(["refine", rpc, "--gcps", str(g), "--out", str(tmp_path / "four")]) == 0
+    four = json.loads((tmp_path / "four" / "report.json").read_text())
+    for n in ("a0_px", "b0_px"):
+        assert abs(rep["parameters"][0][n]["value"] - four["parameters"][0][n]["value"]) < 1e-6
+    assert "## GCPs" in (tmp_path / "o" / "report.md").read_text()

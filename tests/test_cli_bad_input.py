@@ -84,6 +84,8 @@ def files(tmp_path_factory):
     f["gcps_high"].write_text(head + body.replace(f",{rows[2][3]!r},", ",214000.0,", 1))
     f["gcps_far"] = d / "gcps_far.csv"
     f["gcps_far"].write_text(head + body.replace(f",{rows[2][2]!r},", f",{rows[2][2] + 4.5!r},", 1))
+    f["gcps_million"] = d / "gcps_million.csv"
+    f["gcps_million"].write_text(head + body.replace(f",{rows[1][4]!r},", f",{rows[1][4] + 1e6!r},", 1))
     f["gcps_img5"] = d / "gcps_img5.csv"
     f["gcps_img5"].write_text("id,lon_deg,lat_deg,h_m,col_px_5,row_px_5\n" + body)
     f["gcps_role"] = d / "gcps_role.csv"
@@ -190,6 +192,8 @@ CASES = [
      r"h_m 214000 is not a place on the Earth", (NEW,)),
     ("refine: 4.5 degrees outside the ground box", "refine {qb} --gcps {gcps_far} --out " + NEW, 2,
      r"outside the ground box of image 0 .*latitude", (NEW,)),
+    ("refine: a GCP measured 10^6 px off", "refine {qb} --gcps {gcps_million} --out " + NEW, 2,
+     r"point .*: its measurement in image 0 .* is outside that image", (NEW,)),
     ("refine: column for a missing image", "refine {qb} --gcps {gcps_img5} --out " + NEW, 2,
      r"column `col_px_5` is for image 5, but 1 RPC file", (NEW,)),
     ("refine: unknown role", "refine {qb} --gcps {gcps_role} --out " + NEW, 2, r"role must be .*'control'",

@@ -3,6 +3,7 @@ Pleiades blocks with known truth, exact folding, the ground polynomial, and the 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import gtsam
@@ -224,3 +225,84 @@ def test_closed_form_leave_one_out_matches_the_shift_average_and_the_re_solves()
     b = refine_compensation(vendor, pts, obs, form="affine", leave_one_out="resolve")
     assert a.loo_rms_px > a.gcp_rms_px_after
     assert a.loo_rms_px == pytest.approx(b.loo_rms_px, rel=1e-5)
+
+
+def test_gcp_test_closed_form_single_image_shift():
+    """One image, exact GCPs, shift, no priors, sigma as stated: GCP g's prediction from the others
+    is r_g - mean(r_others) with covariance sigma^2 (1 + 1/(n-1)) I, so its test statistic is
+    |r_g - mean(r_others)|^2 / (sigma^2 (1 + 1/(n-1))) (r: the residuals without correction)."""
+    from studies.scenes import rpc_block
+
+    truth = read_rpc(rpc_path("s2p_phr1a_calanques1_RPC.XML"))
+    rng = np.random.default_rng(9)
+    pts, obs = rpc_block([truth], rng, n_gcp=7, n_check=0, n_tie=0, sigma_px=0.5)
+    r = refine_compensation([biased_rpc(truth, np.array([3.0, -2.0]))], pts, obs, form="shift",
+                            prior_sigmas_px=None, variance_components="off", snooping_alpha=None)
+    res0, n = r.gcp_residuals_before_px, 7
+    for g, t in enumerate(r.gcp_tests):
+        d = res0[g] - (res0.sum(axis=0) - res0[g]) / (n - 1)
+        assert t.dof == 2 and t.statistic == pytest.approx(d @ d / (0.25 * (1 + 1 / (n - 1))), rel=1e-8)
+        np.testing.assert_allclose(t.residuals_px[0], r.gcp_residuals_after_px[g], atol=1e-9)
+
+
+def _tri_gcp_block(rng, n_gcp=6, n_tie=30):
+    from studies.scenes import rpc_block
+
+    tri = [read_rpc(rpc_path(f"s2p_phr1a_calanques{i}_RPC.XML")) for i in (1, 2, 3)]
+    pts, obs = rpc_block(tri, rng, n_gcp=n_gcp, n_check=5, n_tie=n_tie, sigma_px=0.5)
+    vendor = [biased_rpc(m, s) for m, s in zip(tri, rng.normal(0.0, 10.0, (3, 2)))]
+    return vendor, pts, obs
+
+
+def test_gcp_tests_follow_their_chi_square_when_nothing_is_wrong():
+    """12 tri-stereo blocks, 6 GCPs each (with survey covariances), 0.5 px noise as stated: the
+    sum of the 72 GCP statistics is inside its two-sided 99.8 % chi-square band and at most one
+    GCP is rejected at alpha = 0.001 (0.07 expected)."""
+    from scipy import stats
+
+    rng = np.random.default_rng(40)
+    total = dof = rejected = 0
+    for _ in range(12):
+        vendor, pts, obs = _tri_gcp_block(rng)
+        r = refine_compensation(vendor, pts, obs, form="shift", leave_one_out=False)
+        total += sum(t.statistic for t in r.gcp_tests if not t.rejected)
+        dof += sum(t.dof for t in r.gcp_tests if not t.rejected)
+        rejected += sum(t.rejected for t in r.gcp_tests)
+    lo, hi = stats.chi2.ppf([0.001, 0.999], dof)
+    assert lo < total < hi, (total, dof)
+    assert rejected <= 1
+
+
+def test_a_gcp_blunder_is_rejected_and_the_answer_is_the_one_without_it():
+    """A 40 px blunder on one GCP's column in one image: that GCP is rejected (named in the
+    warnings and its test), and the corrections equal those of the block without it; with two
+    GCPs the blunder is flagged, not located."""
+    rng = np.random.default_rng(41)
+    vendor, pts, obs = _tri_gcp_block(rng)
+    g = int(np.flatnonzero(pts.role == "gcp")[2])
+    k = int(np.flatnonzero((obs.point == g) & (obs.image == 1))[0])
+    col = obs.col.copy()
+    col[k] += 40.0
+    bad = dataclasses.replace(obs, col=col)
+    r = refine_compensation(vendor, pts, bad, form="shift")
+    assert [t.id for t in r.gcp_tests if t.rejected] == [pts.ids[g]]
+    assert any(f"GCP {pts.ids[g]!r} rejected" in w for w in r.warnings)
+    t = next(t for t in r.gcp_tests if t.id == pts.ids[g])
+    assert t.p_value < 1e-10 and abs(t.residuals_px[list(t.images).index(1), 0] + 40.0) < 3.0
+    keep = bad.point != g
+    role = pts.role.copy()
+    role[g] = "check"
+    without = refine_compensation(vendor, dataclasses.replace(pts, role=role), bad.subset(keep), form="shift",
+                                  snooping_alpha=None)
+    np.testing.assert_allclose(r.params_px, without.params_px, atol=1e-6)
+    # two GCPs: detected, not located
+    two = np.flatnonzero(pts.role == "gcp")[:2]
+    role = pts.role.copy()
+    role[np.setdiff1d(np.flatnonzero(pts.role == "gcp"), two)] = "check"
+    k = int(np.flatnonzero((obs.point == two[0]) & (obs.image == 1))[0])
+    col = obs.col.copy()
+    col[k] += 40.0
+    r2 = refine_compensation(vendor, dataclasses.replace(pts, role=role), dataclasses.replace(obs, col=col),
+                             form="shift")
+    assert not any(t.rejected for t in r2.gcp_tests)
+    assert any("detected but not located" in w for w in r2.warnings)

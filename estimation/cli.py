@@ -56,8 +56,13 @@ from .cli_output import (
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_PIPE = 0, 1, 2, 141  # 141: the reader went away (SIGPIPE), as Unix tools
 
 
-def _read_columns(path: str, names: tuple[str, ...]) -> list[np.ndarray]:
-    """Read float columns by header name from a CSV file; errors name file, line and field."""
+ID_COLUMNS = ("point_id", "id")  # a CSV's point identifier, passed through to the output
+
+
+def _read_columns(path: str, names: tuple[str, ...], ids: list | None = None) -> list[np.ndarray]:
+    """Read float columns by header name from a CSV file; errors name file, line and field.
+    With a list ``ids``, the first of `ID_COLUMNS` the file has is appended to it (its name
+    first), row by row."""
     with text_stream(path) as f:
         reader = csv.DictReader(f)
         if reader.fieldnames is None:
@@ -68,7 +73,12 @@ def _read_columns(path: str, names: tuple[str, ...]) -> list[np.ndarray]:
                 f"{path}: line 1: missing column(s) {', '.join(missing)}; header is {', '.join(reader.fieldnames)}"
             )
         cols = {n: [] for n in names}
+        id_col = next((c for c in ID_COLUMNS if c in reader.fieldnames), None)
+        if ids is not None and id_col is not None:
+            ids.append(id_col)
         for rec in reader:
+            if ids is not None and id_col is not None:
+                ids.append(rec[id_col])
             for n in names:
                 v = rec[n]
                 try:
@@ -81,11 +91,12 @@ def _read_columns(path: str, names: tuple[str, ...]) -> list[np.ndarray]:
     return [np.array(cols[n]) for n in names]
 
 
-def _write_columns(out, header: tuple[str, ...], columns) -> None:
+def _write_columns(out, header: tuple[str, ...], columns, ids=None) -> None:
+    """CSV of float columns; ``ids`` ([name, value per row]) becomes the first column."""
     w = csv.writer(out, lineterminator="\n")
-    w.writerow(header)
-    for rec in zip(*columns):
-        w.writerow([repr(float(x)) for x in rec])
+    w.writerow(([ids[0]] if ids else []) + list(header))
+    for k, rec in enumerate(zip(*columns)):
+        w.writerow(([ids[k + 1]] if ids else []) + [repr(float(x)) for x in rec])
 
 
 def _load(path: str):
@@ -140,16 +151,16 @@ def _cmd_check(args) -> int:
     return 0 if ok.all() else 1
 
 
-def _points(args, names):
-    """The input points: from --csv, or from the per-column options (equal lengths, or one value
-    for all); both at once is refused."""
+def _points(args, names, ids=None):
+    """The input points: from --csv (its id column appended to ``ids``, see `_read_columns`), or
+    from the per-column options (equal lengths, or one value for all); both at once is refused."""
     opts = ['--' + n.replace('_', '-') for n in names]
     vals = [getattr(args, n) for n in names]
     if args.csv:
         given = [o for o, v in zip(opts, vals) if v is not None]
         if given:
             raise CLIError(f"give --csv or {', '.join(opts)}, not both (got --csv and {', '.join(given)})")
-        return _read_columns(args.csv, names)
+        return _read_columns(args.csv, names, ids)
     if any(v is None for v in vals):
         raise CLIError(f"give --csv FILE or all of {', '.join(opts)}")
     n = max(len(v) for v in vals)
@@ -178,25 +189,27 @@ def _check_out(args, *inputs, suffixes=(".csv",)):
 def _cmd_project(args) -> int:
     _check_out(args, args.file, args.csv)
     m = _load(args.file)
-    lon, lat, h = _points(args, ("lon_deg", "lat_deg", "h_m"))
+    ids = []
+    lon, lat, h = _points(args, ("lon_deg", "lat_deg", "h_m"), ids)
     try:
         col, row = m.project(lon, lat, h)
     except ValueError as exc:
-        raise CLIError(str(exc)) from exc
+        raise CLIError(f"{args.csv or 'the points'}: {exc}") from exc
     with _out(args) as f:
-        _write_columns(f, ("lon_deg", "lat_deg", "h_m", "col_px", "row_px"), (lon, lat, h, col, row))
+        _write_columns(f, ("lon_deg", "lat_deg", "h_m", "col_px", "row_px"), (lon, lat, h, col, row), ids)
     return 0
 
 
 def _cmd_localize(args) -> int:
     _check_out(args, args.file, args.csv)
     m = _load(args.file)
-    col, row, h = _points(args, ("col_px", "row_px", "h_m"))
+    ids = []
+    col, row, h = _points(args, ("col_px", "row_px", "h_m"), ids)
     r = m.localize(col, row, h, tol_px=args.tol_px, full_output=True)
     with _out(args) as f:
         _write_columns(
             f, ("col_px", "row_px", "h_m", "lon_deg", "lat_deg", "converged", "residual_px"),
-            (col, row, h, r.lon_deg, r.lat_deg, r.converged.astype(float), r.residual_px),
+            (col, row, h, r.lon_deg, r.lat_deg, r.converged.astype(float), r.residual_px), ids,
         )
     if not r.converged.all():
         bad = np.flatnonzero(~r.converged)

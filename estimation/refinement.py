@@ -108,9 +108,12 @@ class BlockPoints:
                 raise ValueError(f"`{name}` must have shape ({n},), got {a.shape}")
             object.__setattr__(self, name, a)
         role = np.asarray(self.role, dtype=object)
-        bad = [r for r in role if r not in ("gcp", "check", "tie")]
-        if role.shape != (n,) or bad:
-            raise ValueError(f"`role` must be {n} of 'gcp', 'check', 'tie'; got {sorted(set(map(str, bad)))}")
+        if role.shape != (n,):
+            raise ValueError(f"`role` must have one entry per point ({n}), got shape {role.shape}")
+        bad = [i for i, r in enumerate(role) if r not in ("gcp", "check", "tie")]
+        if bad:
+            raise ValueError(f"point {self.ids[bad[0]]!r}: `role` must be 'gcp', 'check' or 'tie', got "
+                             f"{role[bad[0]]!r} ({len(bad)} point(s) like it)")
         object.__setattr__(self, "role", role)
         C = np.broadcast_to(np.asarray(self.cov_enu_m2, float), (n, 3, 3)).copy()
         problem = point_covariance_problem(self.ids, role, C)

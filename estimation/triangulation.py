@@ -628,9 +628,13 @@ def read_block(path) -> Block:
         fr = d["frame"]
         frame = LocalFrame(*(_finite_float(_need(fr, k, f"{where}: `frame`"), f"{where}: `frame.{k}`")
                              for k in ("lon_deg", "lat_deg", "h_m")))
-    images = []
+    images, image_entry = [], {}
     for n, e in enumerate(_need(d, "images", where)):
         w = f"{where}: images[{n}]"
+        iid = str(_need(e, "id", w))
+        if iid in image_entry:
+            raise ValueError(f"{w}: image id {iid!r} is given twice (also images[{image_entry[iid]}])")
+        image_entry[iid] = n
         sensor = _need(e, "sensor", w)
         src = _need(e, "model", w)
         if not isinstance(src, str):

@@ -581,9 +581,9 @@ class RPCModel:
         if bad.any():
             idx = np.flatnonzero(bad)
             raise DenominatorError(
-                f"RPC denominator below `den_tol`={den_tol:g} (or not finite) at "
-                f"{idx.size} point(s), first flat indices {idx[:10].tolist()}: these "
-                "points are far outside the model's domain or the input is not finite",
+                f"the RPC's denominator is (nearly) zero (below {den_tol:g}) or not finite at "
+                f"{idx.size} point(s), first indices {idx[:10].tolist()}: these points are far outside "
+                "the model's ground domain, or the input is not finite",
                 idx,
             )
 

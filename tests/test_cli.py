@@ -336,3 +336,21 @@ def test_refine_rejects_a_gcp_blunder_and_reports_every_gcp(tmp_path, capsys):
     for n in ("a0_px", "b0_px"):
         assert abs(rep["parameters"][0][n]["value"] - four["parameters"][0][n]["value"]) < 1e-6
     assert "## GCPs" in (tmp_path / "o" / "report.md").read_text()
+
+
+def test_project_and_localize_pass_the_point_ids_through(tmp_path, capsys):
+    """A `point_id` (or `id`) column of the input comes first in the output, row for row; the
+    numbers are those of the library."""
+    m = read_rpc(RPC)
+    f = tmp_path / "g.csv"
+    f.write_text("point_id,lon_deg,lat_deg,h_m\nA-1,5.5,43.25,100\nB 2,5.51,43.26,150\n")
+    assert main(["rpc", "project", RPC, "--csv", str(f)]) == 0
+    rows = _csv(capsys.readouterr().out)
+    assert [r["point_id"] for r in rows] == ["A-1", "B 2"]
+    c, r = m.project([5.5, 5.51], [43.25, 43.26], [100.0, 150.0])
+    np.testing.assert_array_equal([float(x["col_px"]) for x in rows], c)
+    g = tmp_path / "i.csv"
+    g.write_text("id,col_px,row_px,h_m\nq,100,200,50\n")
+    assert main(["rpc", "localize", RPC, "--csv", str(g)]) == 0
+    rows = _csv(capsys.readouterr().out)
+    assert rows[0]["id"] == "q" and float(rows[0]["lon_deg"]) == pytest.approx(m.localize(100.0, 200.0, 50.0)[0])

@@ -123,6 +123,7 @@ def files(tmp_path_factory):
     g = next(i for i, p in enumerate(blk["points"]) if p["role"] == "gcp")
     variant("block_singular", lambda b: b["points"][g].update(cov_enu_m2=[[1, 0, 0], [0, 1, 0], [0, 0, 0]]))
     variant("block_twice", lambda b: b["observations"].append(dict(b["observations"][0])))
+    variant("block_dup_image", lambda b: b["images"][1].update(id=b["images"][0]["id"]))
     f["block_gcp_id"] = blk["points"][g]["id"]
     f["wrong_image"] = rpcs[0]["id"]
     f["block_text"] = d / "block_text.json"
@@ -203,6 +204,8 @@ CASES = [
      r"points\[\d+\]: point '{block_gcp_id}' \(gcp\): `cov_enu_m2` is singular", (NEW,)),
     ("triangulate: measured twice", "triangulate {block_twice} --out " + NEW, 2, r"is measured twice in image",
      (NEW,)),
+    ("triangulate: duplicate image id", "triangulate {block_dup_image} --out " + NEW, 2,
+     r"images\[1\]: image id .* is given twice \(also images\[0\]\)", (NEW,)),
     ("triangulate: --alpha 2", "triangulate {block} --alpha 2 --out " + NEW, 2, r"--alpha: must be between 0 and 1",
      (NEW,)),
     ("triangulate: non-empty --out", "triangulate {block} --out {full}", 2, r"folder is not empty", ()),

@@ -356,7 +356,8 @@ def _cmd_intersect(args) -> int:
 _TEXT, _INTS = ("point_id", "message", "flag"), ("n_obs", "status", "dof")
 
 
-def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma_px: float | None = None):
+def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma_px: float | None = None,
+              crs: str | None = None):
     """Read ground points and their image measurements for `refine`.
 
     CSV: header ``id, lon_deg, lat_deg, h_m`` then optional ``sigma_e_m,
@@ -377,6 +378,13 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
     Heights in ``egm96`` (above the EGM96 geoid) are converted to heights
     above the WGS84 ellipsoid here, h = H + N (`factors.geoid`).
 
+    ``crs`` (CSV only; any CRS pyproj knows, e.g. ``EPSG:32631``): the CSV gives
+    ``x, y`` in that CRS's axis units (easting, northing for a projected CRS; longitude,
+    latitude for a geographic one) instead of ``lon_deg, lat_deg``; they are converted to
+    WGS84 here (pyproj), and the horizontal sigmas, given along the CRS's axes, are turned
+    into east/north at each point (grid convergence and scale, from the transformation's
+    own Jacobian).
+
     Returns (BlockPoints, BlockObservations, datums, sigma_source): the points
     with ellipsoidal heights, the vertical datum each height was given in, and
     where the measurement sigmas came from ("file", "option" or "implicit").
@@ -395,6 +403,13 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
 
     p = Path(path)
     text = text_stream(path).getvalue()
+    to_wgs84 = None
+    if crs is not None:
+        if p.suffix.lower() in (".geojson", ".json"):
+            raise CLIError(f"{path}: --crs is for CSV files; GeoJSON coordinates are WGS84 longitude, latitude "
+                           "(RFC 7946)")
+        to_wgs84 = _crs_transformer(crs)
+    xy = ("x", "y") if to_wgs84 else ("lon_deg", "lat_deg")
     ids, ll, sig, role, meas, datums, spx = [], [], [], [], [], [], []
 
     def point_sigma(value, where):
@@ -438,18 +453,19 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
         reader = csv.DictReader(text.splitlines())
         if reader.fieldnames is None:
             raise CLIError(f"{path}: empty file")
-        need = ("id", "lon_deg", "lat_deg", "h_m")
+        need = ("id", *xy, "h_m")
         missing = [c for c in need if c not in reader.fieldnames]
         if missing:
             raise CLIError(f"{path}: line 1: missing column(s) {', '.join(missing)}; header is "
-                           f"{', '.join(reader.fieldnames)}")
+                           f"{', '.join(reader.fieldnames)}" + (f" (with --crs {crs}: x, y in that CRS)"
+                                                                 if to_wgs84 else ""))
         _check_measurement_columns(path, reader.fieldnames, n_images)
         for rec in reader:
             ln = reader.line_num
             try:
-                ll.append(tuple(float(rec[c]) for c in ("lon_deg", "lat_deg", "h_m")))
+                ll.append(tuple(float(rec[c]) for c in (*xy, "h_m")))
             except (TypeError, ValueError):
-                raise CLIError(f"{path}: line {ln}: lon_deg, lat_deg, h_m must be numbers") from None
+                raise CLIError(f"{path}: line {ln}: {', '.join(xy)}, h_m must be numbers") from None
             obs = {}
             for k in range(n_images):
                 names = [(f"col_px_{k}", f"row_px_{k}")] + ([("col_px", "row_px")] if n_images == 1 else [])
@@ -480,6 +496,9 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
     n = len(ids)
     if n == 0:
         raise CLIError(f"{path}: no points")
+    J_en = None
+    if to_wgs84 is not None:
+        ll, J_en = _crs_to_wgs84(to_wgs84, np.asarray(ll, float).reshape(-1, 3), path, ids)
     first = {}
     for i, pid in enumerate(ids):
         if pid in first:
@@ -502,6 +521,8 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
             if s.shape != (3,) or not np.all(s > 0):
                 raise CLIError(f"{path}: point {ids[i]!r}: sigmas must be 3 positive metres")
             cov[i] = np.diag(s**2)
+            if J_en is not None:  # sigmas along the CRS axes -> east, north at the point
+                cov[i, :2, :2] = J_en[i] @ cov[i, :2, :2] @ J_en[i].T
     if sigma_px is not None and not (np.isfinite(sigma_px) and sigma_px > 0):
         raise CLIError(f"`--sigma-px` must be a positive number of pixels, got {sigma_px!r}")
     fallback = 1.0 if sigma_px is None else float(sigma_px)
@@ -524,6 +545,38 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
     except ValueError as exc:
         raise CLIError(f"{path}: {exc}") from exc
     return pts, obs, datums, source
+
+
+def _crs_transformer(crs: str):
+    """A pyproj transformer from ``crs`` to WGS84 longitude, latitude (degrees), x/y order."""
+    from pyproj import CRS, Transformer
+    from pyproj.exceptions import CRSError
+
+    try:
+        src = CRS.from_user_input(crs)
+    except CRSError as exc:
+        raise CLIError(f"--crs {crs}: not a coordinate reference system pyproj knows ({exc})") from None
+    return Transformer.from_crs(src, "EPSG:4326", always_xy=True)
+
+
+def _crs_to_wgs84(transformer, xyh, path, ids):
+    """(N, 3) x, y, h in the CRS -> ((N, 3) lon_deg, lat_deg, h_m, (N, 2, 2) Jacobian of local east,
+    north (m) with respect to x, y), by 1-unit differences of the transformation itself."""
+    from factors import LocalFrame
+
+    x, y, h = xyh.T
+    lon, lat = transformer.transform(x, y)
+    lon, lat = np.asarray(lon, float), np.asarray(lat, float)
+    bad = np.flatnonzero(~(np.isfinite(lon) & np.isfinite(lat)))
+    if bad.size:
+        raise CLIError(f"{path}: point {ids[bad[0]]!r}: x {x[bad[0]]:.10g}, y {y[bad[0]]:.10g} cannot be "
+                       "transformed to WGS84 (outside the CRS's area?)")
+    J = np.zeros((len(x), 2, 2))
+    for j, (dx, dy) in enumerate(((1.0, 0.0), (0.0, 1.0))):
+        lo, la = transformer.transform(x + dx, y + dy)
+        for i in range(len(x)):
+            J[i, :, j] = LocalFrame(lon[i], lat[i], h[i]).geodetic2enu(lo[i], la[i], h[i])[:2]
+    return np.column_stack([lon, lat, h]), J
 
 
 def _check_measurement_columns(path, fieldnames, n_images) -> None:
@@ -667,7 +720,7 @@ def _compensation_report(r, files) -> dict:
 def _cmd_refine(args) -> int:
     datum = _datum_name(args.vertical_datum, "--vertical-datum")
     models = [_load(f) for f in args.rpc]
-    pts, obs, datums, sigma_source = read_gcps(args.gcps, len(models), datum, args.sigma_px)
+    pts, obs, datums, sigma_source = read_gcps(args.gcps, len(models), datum, args.sigma_px, args.crs)
     if not (pts.role == "gcp").any():
         raise CLIError(f"{args.gcps}: no GCPs (points with role gcp): --method {args.method} needs ground control")
     check_ground_domain(models, pts, obs, args.rpc)
@@ -1246,6 +1299,9 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--vertical-datum", default="ellipsoid", metavar="{ellipsoid,egm96}",
                    help="datum of the GCP heights h_m: ellipsoid (WGS84, default) or egm96 (above the EGM96 geoid); "
                         "a `datum` column (CSV) or property (GeoJSON) overrides it per point")
+    a.add_argument("--crs", default=None,
+                   help="CRS of the CSV's ground coordinates, any pyproj input (e.g. EPSG:32631): columns x, y in "
+                        "its units instead of lon_deg, lat_deg (default: WGS84 degrees)")
     a.add_argument("--no-priors", action="store_true",
                    help="no a-priori sigmas on the corrections (then each image needs enough GCPs)")
     a.add_argument("--sigma-px", type=float, default=None,

@@ -354,3 +354,51 @@ def test_project_and_localize_pass_the_point_ids_through(tmp_path, capsys):
     assert main(["rpc", "localize", RPC, "--csv", str(g)]) == 0
     rows = _csv(capsys.readouterr().out)
     assert rows[0]["id"] == "q" and float(rows[0]["lon_deg"]) == pytest.approx(m.localize(100.0, 200.0, 50.0)[0])
+
+
+def test_refine_reads_gcps_in_a_projected_crs(tmp_path):
+    """The QuickBird GCPs written in UTM (x, y via pyproj) with --crs give the same refinement as the
+    GeoJSON in WGS84; a sigma along grid x only becomes an east/north covariance whose major axis
+    points along the grid x direction (its azimuth from pyproj.Geod, not from this package)."""
+    import json
+
+    from pyproj import Geod, Transformer
+
+    rpc = str(rpc_path("orthority_qb02_basic1b_geotiff_rpc.json"))
+    gj = rpc_path("orthority_qb02_basic1b_gcps.geojson")
+    feats = json.loads(gj.read_text())["features"]
+    lon0 = feats[0]["geometry"]["coordinates"][0]
+    lat0 = feats[0]["geometry"]["coordinates"][1]
+    epsg = (32600 if lat0 >= 0 else 32700) + int((lon0 + 180) // 6) + 1
+    fwd = Transformer.from_crs("EPSG:4326", f"EPSG:{epsg}", always_xy=True)
+    lines = ["id,x,y,h_m,col_px_0,row_px_0"]
+    for i, f in enumerate(feats):
+        lo, la, h = f["geometry"]["coordinates"]
+        x, y = fwd.transform(lo, la)
+        c, r = f["properties"]["ji"]
+        lines.append(f"{f['properties'].get('id', f'g{i}')},{x!r},{y!r},{h!r},{c!r},{r!r}")
+    g = tmp_path / "utm.csv"
+    g.write_text("\n".join(lines) + "\n")
+    assert main(["refine", rpc, "--gcps", str(gj), "--out", str(tmp_path / "a")]) == 0
+    assert main(["refine", rpc, "--gcps", str(g), "--crs", f"EPSG:{epsg}", "--out", str(tmp_path / "b")]) == 0
+    a, b = (json.loads((tmp_path / x / "report.json").read_text()) for x in "ab")
+    for n in ("a0_px", "b0_px"):
+        assert abs(a["parameters"][0][n]["value"] - b["parameters"][0][n]["value"]) < 1e-6
+    # sigmas along the grid axes
+    from estimation.cli import read_gcps
+
+    s = tmp_path / "s.csv"
+    x, y = fwd.transform(lon0, lat0)
+    s.write_text(f"id,x,y,h_m,sigma_e_m,sigma_n_m,sigma_u_m,col_px_0,row_px_0\np,{x!r},{y!r},10,1.0,0.001,0.5,1,1\n")
+    pts, *_ = read_gcps(str(s), 1, crs=f"EPSG:{epsg}")
+    assert pts.lon_deg[0] == pytest.approx(lon0, abs=1e-9) and pts.lat_deg[0] == pytest.approx(lat0, abs=1e-9)
+    C = pts.cov_enu_m2[0]
+    w, v = np.linalg.eigh(C[:2, :2])
+    major = v[:, 1]
+    inv = Transformer.from_crs(f"EPSG:{epsg}", "EPSG:4326", always_xy=True)
+    lo1, la1 = inv.transform(x + 1000.0, y)
+    az = Geod(ellps="WGS84").inv(lon0, lat0, lo1, la1)[0]
+    angle = np.degrees(np.arctan2(major[0], major[1]))
+    assert abs((angle - az + 90.0) % 180.0 - 90.0) < 1e-3, (angle, az)
+    assert w[1] == pytest.approx(1.0, rel=2e-3) and C[2, 2] == pytest.approx(0.25)
+    assert main(["refine", rpc, "--gcps", str(g), "--crs", "EPSG:999999", "--out", str(tmp_path / "c")]) == 2

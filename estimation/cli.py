@@ -1008,7 +1008,7 @@ def _triangulate_into(args, block, r, out, final) -> int:
         warnings.insert(0, "image measurement sigma not given for every observation (no `sigma_px`): 1 px assumed "
                            "where missing (see the variance components)")
     sections = [_warnings_section(warnings), _variance_section(r), _parameter_section(r), _prior_dominated_section(r),
-                _models_section(refined),
+                _models_section(refined), _rejected_section(rejected, dropped),
                 {"title": "Heights", "note": f"Input point heights: {_block_datum(args.block)} (converted on reading). "
                  "Every height written (points.csv h_m, the adjusted models) is in metres above the WGS84 "
                  "ellipsoid."}]
@@ -1097,6 +1097,27 @@ def _parameter_section(r) -> dict:
             "note": "Sigmas are a-priori covariances propagated to the solution (not scaled by the variance "
                     "factor).", "columns": ["image", "sensor", "parameter", "unit", "correction", "sd", "prior_sd"],
             "rows": rows}
+
+
+MAX_REPORT_ROWS = 200  # rows of a per-observation table in report.html/md (report.json has them all)
+
+
+def _rejected_section(rejected, dropped) -> dict | None:
+    """The rejected and dropped observations, one row each (the first MAX_REPORT_ROWS)."""
+    rows = [{"index": str(e["index"]), "point": e["point"], "image": e["image"],
+             "residual (px)": f"{np.hypot(*e['residual_px']):.3g}", "statistic": f"{e['statistic']:.3g}",
+             "p_value": f"{e['p_value']:.2g}", "why": "blunder" if e["located"] else
+             "blunder not located: the point's every ray"} for e in rejected]
+    rows += [{"index": str(e["index"]), "point": e["point"], "image": e["image"], "residual (px)": "",
+              "statistic": "", "p_value": "", "why": "dropped: its point kept fewer than two rays"} for e in dropped]
+    if not rows:
+        return None
+    more = len(rows) - MAX_REPORT_ROWS
+    return {"title": "Rejected and dropped observations",
+            "note": "index: the observation's position in the block file's observations list. "
+                    + (f"The first {MAX_REPORT_ROWS} of {len(rows)}; report.json lists all." if more > 0 else ""),
+            "columns": ["index", "point", "image", "residual (px)", "statistic", "p_value", "why"],
+            "rows": rows[:MAX_REPORT_ROWS]}
 
 
 def _models_section(refined) -> dict | None:

@@ -826,6 +826,10 @@ def test_triangulate_command_line_end_to_end(tmp_path):
     blockfile = _json.loads((tmp_path / "block.json").read_text())["observations"]
     for e in rep["dropped_observations"] + rep["rejected_observations"]:
         assert (blockfile[e["index"]]["point"], blockfile[e["index"]]["image"]) == (e["point"], e["image"])
+    # and each one in the Markdown / HTML report, by its index, point and image
+    md = (out / "report.md").read_text()
+    for e in rep["rejected_observations"]:
+        assert f"| {e['index']} | {e['point']} | {e['image']} |" in md
     rows = list(_csv.DictReader(open(out / "points.csv")))
     assert [r["id"] for r in rows] == list(lib.point_ids)
     for r, C, pid in zip(rows, lib.points_cov_enu_m2, lib.point_ids):

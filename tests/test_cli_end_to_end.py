@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 from .conftest import rpc_path
 
@@ -42,3 +41,17 @@ def test_every_subcommand_has_complete_help():
                 ["intersect"], ["refine"], ["triangulate"], ["fit-rpc"], ["demo"], ["study"]):
         p = _run(*cmd, "--help")
         assert p.returncode == 0 and "usage:" in p.stdout, cmd
+
+
+def test_the_bundled_example_block_runs_and_its_check_points_agree(tmp_path):
+    """`sensorgraph triangulate studies/data/example_block/block.json`: exit 0, every image
+    adjusted, and the 8 check points (their coordinates are the simulation's truth) within
+    their covariances: joint NEES p-value above 0.001."""
+    from studies.make_example_block import OUT
+
+    p = _run("triangulate", str(OUT / "block.json"), "--out", str(tmp_path / "tri"))
+    assert p.returncode == 0, p.stderr
+    rep = json.loads((tmp_path / "tri" / "report.json").read_text())
+    assert {e["image"] for e in rep["refined_models"]} == {"wv1_a", "wv1_b", "spot", "rpc_1", "rpc_2", "air"}
+    s = rep["check_points"]["summary"]
+    assert s["n"] == 8 and s["joint_nees_p_value"] > 1e-3, s

@@ -205,15 +205,26 @@ def _cmd_localize(args) -> int:
     m = _load(args.file)
     ids = []
     col, row, h = _points(args, ("col_px", "row_px", "h_m"), ids)
+    from factors.rpc import LOCALIZE_STATUS
+
     r = m.localize(col, row, h, tol_px=args.tol_px, full_output=True)
     with _out(args) as f:
-        _write_columns(
-            f, ("col_px", "row_px", "h_m", "lon_deg", "lat_deg", "converged", "residual_px"),
-            (col, row, h, r.lon_deg, r.lat_deg, r.converged.astype(float), r.residual_px), ids,
-        )
-    if not r.converged.all():
-        bad = np.flatnonzero(~r.converged)
-        print(f"warning: {bad.size} point(s) did not converge (rows {(bad + 1).tolist()[:10]}...)", file=sys.stderr)
+        w = csv.writer(f, lineterminator="\n")
+        w.writerow(([ids[0]] if ids else []) + ["col_px", "row_px", "h_m", "lon_deg", "lat_deg", "converged",
+                                                 "residual_px", "status", "message"])
+        for k in range(col.size):
+            w.writerow(([ids[k + 1]] if ids else []) + [repr(float(x)) for x in (
+                col[k], row[k], h[k], r.lon_deg[k], r.lat_deg[k], float(r.converged[k]), r.residual_px[k])]
+                + [int(r.status[k]), LOCALIZE_STATUS[int(r.status[k])].replace(" (see `domain_margin`)", "")])
+    if not (r.status == 0).all():
+        bad = np.flatnonzero(r.status != 0)
+        codes, counts = np.unique(r.status[bad], return_counts=True)
+        why = "; ".join(f"{n} {LOCALIZE_STATUS[int(c)].replace(' (see `domain_margin`)', '')}"
+                        for c, n in zip(codes, counts))
+        rows = ", ".join(str(i + (2 if args.csv else 1)) for i in bad[:10])  # CSV lines (1: the header)
+        print(f"sensorgraph: warning: {bad.size} point(s) not localised ({why}); input "
+              f"{'lines' if args.csv else 'points'} {rows}{' ...' if bad.size > 10 else ''} (columns status, "
+              "message)", file=sys.stderr)
         return 1
     return 0
 

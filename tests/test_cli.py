@@ -402,3 +402,16 @@ def test_refine_reads_gcps_in_a_projected_crs(tmp_path):
     assert abs((angle - az + 90.0) % 180.0 - 90.0) < 1e-3, (angle, az)
     assert w[1] == pytest.approx(1.0, rel=2e-3) and C[2, 2] == pytest.approx(0.25)
     assert main(["refine", rpc, "--gcps", str(g), "--crs", "EPSG:999999", "--out", str(tmp_path / "c")]) == 2
+
+
+def test_localize_says_why_a_point_is_not_localised(capsys):
+    """A converged solution outside the ground domain is reported as such (status 5 of
+    factors.rpc.LOCALIZE_STATUS), not as 'did not converge'."""
+    from factors.rpc import LOCALIZE_STATUS
+
+    assert main(["rpc", "localize", RPC, "--col-px", "100", "-90000", "--row-px", "100", "--h-m", "100"]) == 1
+    cap = capsys.readouterr()
+    rows = _csv(cap.out)
+    assert [r["status"] for r in rows] == ["0", "5"]
+    assert rows[1]["message"] in LOCALIZE_STATUS[5] and "outside the ground domain" in cap.err
+    assert "did not converge" not in cap.err and "points 2" in cap.err

@@ -958,15 +958,32 @@ def _cmd_triangulate(args) -> int:
         raise CLIError(f"{args.block}: {exc}") from exc
     final = Path(args.out)
     inputs = [args.block, *(im.source for im in block.images if im.source)]
+    say = _progress(args)
+    say(f"{args.block}: {len(block.images)} images, {len(block.points.ids)} points, "
+        f"{block.observations.point.size} observations")
     with staged_folder(final, overwrite=args.overwrite, inputs=inputs) as out:
         try:
             r = triangulate(block, robust=None if args.robust == "none" else args.robust,
                             snooping_alpha=None if args.no_snooping else args.alpha,
-                            variance_components=args.variance_components)
+                            variance_components=args.variance_components, progress=say)
         except (ValueError, RankDeficiencyError) as exc:
             raise CLIError(str(exc)) from exc
         _refuse_failed_block(r, block, args)
+        say("adjusted; writing the models and the report")
         return _triangulate_into(args, block, r, out, final)
+
+
+def _progress(args):
+    """A progress printer for long commands: one line per stage on stderr with the elapsed
+    seconds, silent with --quiet."""
+    import time
+
+    t0 = time.perf_counter()
+
+    def say(msg):
+        if not getattr(args, "quiet", False):
+            print(f"sensorgraph: [{time.perf_counter() - t0:6.1f} s] {msg}", file=sys.stderr, flush=True)
+    return say
 
 
 MIN_KEPT_FRACTION = 0.5  # an image (or the block) that keeps less of its observations is a failed adjustment
@@ -1238,6 +1255,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--version", action="version", version=f"sensorgraph {_version()}")
     p.add_argument("--debug", action="store_true", help="show the traceback of an internal error")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on standard error")
     sub = p.add_subparsers(dest="command", required=True)
     rpc = sub.add_parser("rpc", help="rational polynomial camera tools")
     rs = rpc.add_subparsers(dest="rpc_command", required=True)

@@ -2169,6 +2169,7 @@ def adjust_block(
     refit: bool = True,
     numba_threads: int | None = 1,
     blas_threads: int | None = 1,
+    progress=None,
 ) -> TriangulationResult:
     """Adjust a multi-sensor block with blunder detection (one adjustment; `triangulate` adds the
     variance components and may re-run it with estimated sigmas).
@@ -2255,6 +2256,8 @@ def adjust_block(
         columns, where a second thread on a loaded 2-core machine made a
         300 x 300 Cholesky take 0.5 s instead of milliseconds. None keeps
         the setting.
+    progress : callable(str), optional
+        Called with a one-line summary after each round of adjustment and tests.
 
     Returns
     -------
@@ -2323,8 +2326,7 @@ def adjust_block(
     with _numba_threads(numba_threads), _blas_threads(blas_threads):
         return _triangulate(block, est, snooping_alpha, test, rejection, max_rounds, max_iter, step_tol,
                             (robust_rel_tol, robust_step_tol), robust_max_iter, margin_rows, rank_rtol, test_rank_rtol,
-                            solver, refit,
-                            backend)
+                            solver, refit, backend, progress)
 
 
 @contextlib.contextmanager
@@ -2355,7 +2357,8 @@ def _numba_threads(n):
 
 
 def _triangulate(block, est, snooping_alpha, test, rejection, max_rounds, max_iter, step_tol, robust_rel_tol,
-                 robust_max_iter, margin_rows, rank_rtol, test_rank_rtol, solver, refit, backend="gtsam"):
+                 robust_max_iter, margin_rows, rank_rtol, test_rank_rtol, solver, refit, backend="gtsam",
+                 progress=None):
     timings = dict.fromkeys(TIMING_PHASES, 0.0)
     clock = _PhaseClock(timings)
     with clock("setup"):
@@ -2425,6 +2428,9 @@ def _triangulate(block, est, snooping_alpha, test, rejection, max_rounds, max_it
         sel = np.zeros(0, int)
         if snooping_alpha is not None:
             sel = select_rejections(tests.log_p, block.observations.point[act], snooping_alpha, scheme=rejection)
+        if progress is not None:
+            progress(f"round {rounds} ({stage} least squares): {iterations} iterations so far, "
+                     f"{len(rejected)} observation(s) rejected, {sel.size} more to reject")
         if sel.size == 0:
             if robust_now:
                 stage = "plain"  # robust screening done: the final rounds are plain least squares

@@ -415,3 +415,19 @@ def test_localize_says_why_a_point_is_not_localised(capsys):
     assert [r["status"] for r in rows] == ["0", "5"]
     assert rows[1]["message"] in LOCALIZE_STATUS[5] and "outside the ground domain" in cap.err
     assert "did not converge" not in cap.err and "points 2" in cap.err
+
+
+def test_triangulate_prints_its_progress_unless_quiet(tmp_path, capsys):
+    """One stderr line per stage and per round (with the elapsed seconds); none with --quiet; the
+    rounds reported are the result's."""
+    import json
+
+    from studies.make_example_block import OUT
+
+    assert main(["triangulate", str(OUT / "block.json"), "--out", str(tmp_path / "a")]) == 0
+    err = capsys.readouterr().err
+    rounds = [ln for ln in err.splitlines() if "] round " in ln]
+    rep = json.loads((tmp_path / "a" / "report.json").read_text())
+    assert len(rounds) == rep["rounds"] and "6 images, 74 points" in err
+    assert main(["--quiet", "triangulate", str(OUT / "block.json"), "--out", str(tmp_path / "b")]) == 0
+    assert "] round " not in capsys.readouterr().err

@@ -251,12 +251,15 @@ def _read_measurements(path: str, n_images: int):
     """Long-format image measurements: one row per (point, image) with
     point_id, image (0-based index into the --rpc list), col_px, row_px and an
     optional sigma_px. Returns point ids (in first-seen order) and (N, M)
-    col, row, sigma arrays with NaN where a point is not seen."""
+    col, row, sigma arrays with NaN where a point is not seen. The wide layout of
+    `refine` (``point_id, col_px_0, row_px_0, col_px_1, ...``) is read too."""
     need = ("point_id", "image", "col_px", "row_px")
     with text_stream(path) as f:
         reader = csv.DictReader(f)
         if reader.fieldnames is None:
             raise CLIError(f"{path}: empty file, expected a header with {', '.join(need)}[, sigma_px]")
+        if "image" not in reader.fieldnames and any(n.startswith("col_px_") for n in reader.fieldnames):
+            return _read_wide_measurements(path, reader, n_images)
         missing = [n for n in need if n not in reader.fieldnames]
         if missing:
             raise CLIError(f"{path}: line 1: missing column(s) {', '.join(missing)}; header is {', '.join(reader.fieldnames)}")
@@ -294,6 +297,52 @@ def _read_measurements(path: str, n_images: int):
     for i, m, c, r, sg in obs:
         col[i, m], row[i, m], sig[i, m] = c, r, sg
     return list(ids), col, row, sig, has_sigma
+
+
+def _read_wide_measurements(path, reader, n_images):
+    """`_read_measurements` for the wide layout (as `refine` reads): ``point_id``, then
+    ``col_px_k, row_px_k`` per image k (empty where not seen) and optionally ``sigma_px``."""
+    if "point_id" not in reader.fieldnames:
+        raise CLIError(f"{path}: line 1: missing column point_id; header is {', '.join(reader.fieldnames)}")
+    _check_measurement_columns(path, reader.fieldnames, n_images)
+    has_sigma = "sigma_px" in reader.fieldnames
+    ids, cols, rows, sigs = [], [], [], []
+    seen = {}
+    for rec in reader:
+        ln = reader.line_num
+        pid = rec["point_id"]
+        if pid in seen:
+            raise CLIError(f"{path}: line {ln}: point {pid!r} is given twice (also line {seen[pid]})")
+        seen[pid] = ln
+        c, r = np.full(n_images, np.nan), np.full(n_images, np.nan)
+        for k in range(n_images):
+            cv, rv = rec.get(f"col_px_{k}"), rec.get(f"row_px_{k}")
+            has_c, has_r = cv not in (None, ""), rv not in (None, "")
+            if has_c != has_r:
+                raise CLIError(f"{path}: line {ln}: point {pid!r}: `{'col' if has_c else 'row'}_px_{k}` is given "
+                               f"but `{'row' if has_c else 'col'}_px_{k}` is empty: give both or neither")
+            if has_c:
+                try:
+                    c[k], r[k] = float(cv), float(rv)
+                except ValueError:
+                    raise CLIError(f"{path}: line {ln}: field `col_px_{k}`/`row_px_{k}`: not a number") from None
+                if not (np.isfinite(c[k]) and np.isfinite(r[k])):
+                    raise CLIError(f"{path}: line {ln}: field `col_px_{k}`/`row_px_{k}`: not finite")
+        sg = 1.0
+        if has_sigma:
+            try:
+                sg = float(rec["sigma_px"])
+            except (TypeError, ValueError):
+                sg = float("nan")
+            if not (np.isfinite(sg) and sg > 0):
+                raise CLIError(f"{path}: line {ln}: field `sigma_px`: must be finite and > 0: {rec['sigma_px']!r}")
+        ids.append(pid)
+        cols.append(c)
+        rows.append(r)
+        sigs.append(np.full(n_images, sg))
+    shape = (len(ids), n_images)
+    return (ids, np.array(cols).reshape(shape), np.array(rows).reshape(shape), np.array(sigs).reshape(shape),
+            has_sigma)
 
 
 def _cmd_intersect(args) -> int:
@@ -1302,7 +1351,8 @@ def build_parser() -> argparse.ArgumentParser:
         "intersect",
         help="ground points (with covariances) from their image coordinates in two or more RPC images",
         description="Space intersection. Measurements: CSV with columns point_id, image (0-based index into the "
-        "--rpc list), col_px, row_px and optionally sigma_px (pixels, (0, 0) = centre of the top-left pixel). "
+        "--rpc list), col_px, row_px and optionally sigma_px (pixels, (0, 0) = centre of the top-left pixel), one "
+        "row per measurement; or one row per point with point_id, col_px_k, row_px_k per image k (as refine reads). "
         "Output: lon_deg, lat_deg (WGS84), h_m (above the ellipsoid), sigmas and covariance terms in metres "
         "(east/north/up at each point), the intersection angle, residual RMS, a status per point, and the "
         "chi-square test of each point's residuals (chi2, dof, p_value, flag). Exit status 1 when some points "

@@ -431,3 +431,22 @@ def test_triangulate_prints_its_progress_unless_quiet(tmp_path, capsys):
     assert len(rounds) == rep["rounds"] and "6 images, 74 points" in err
     assert main(["--quiet", "triangulate", str(OUT / "block.json"), "--out", str(tmp_path / "b")]) == 0
     assert "] round " not in capsys.readouterr().err
+
+
+def test_intersect_reads_the_wide_layout_too(tmp_path):
+    """The same measurements as one row per point (col_px_k, row_px_k, as refine reads) give the
+    same points as the long layout, bit for bit."""
+    f, sc = _measurements(tmp_path, with_sigma=True)
+    rows = _csv(f.read_text())
+    by = {}
+    for r in rows:
+        by.setdefault(r["point_id"], {})[int(r["image"])] = (r["col_px"], r["row_px"])
+    lines = ["point_id,col_px_0,row_px_0,col_px_1,row_px_1,col_px_2,row_px_2,sigma_px"]
+    for pid, m in by.items():
+        lines.append(",".join([pid] + [x for k in range(3) for x in m.get(k, ("", ""))] + ["0.5"]))
+    w = tmp_path / "wide.csv"
+    w.write_text("\n".join(lines) + "\n")
+    rpcs = sum((["--rpc", r] for r in TRI), [])
+    main(["intersect", *rpcs, "--csv", str(f), "--out", str(tmp_path / "a.csv")])
+    main(["intersect", *rpcs, "--csv", str(w), "--out", str(tmp_path / "b.csv")])
+    assert (tmp_path / "a.csv").read_text() == (tmp_path / "b.csv").read_text()

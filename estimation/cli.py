@@ -426,7 +426,9 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
     vertical datum of that row's ``h_m``: ellipsoid or egm96; empty = the
     `vertical_datum` argument) and per image k the columns ``col_px_k,
     row_px_k`` (empty where not seen; for a single image plain ``col_px,
-    row_px`` also work). GeoJSON: Point features [lon, lat, h] whose
+    row_px`` also work). Or one row per measurement (the layout `intersect`
+    reads): the point's columns repeated on each of its rows, with ``image,
+    col_px, row_px``. GeoJSON: Point features [lon, lat, h] whose
     properties carry ``ji`` = [col, row] (one image; orthority's convention,
     pixel centres) or ``images`` = {"k": [col, row], ...}, optionally ``id``,
     ``role``, ``sigmas_enu_m``, ``sigma_px`` and ``datum``.
@@ -520,14 +522,35 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
                            f"{', '.join(reader.fieldnames)}" + (f" (with --crs {crs}: x, y in that CRS)"
                                                                  if to_wgs84 else ""))
         _check_measurement_columns(path, reader.fieldnames, n_images)
+        long = "image" in reader.fieldnames  # one row per measurement (as intersect reads)
+        if long and not {"col_px", "row_px"} <= set(reader.fieldnames):
+            raise CLIError(f"{path}: line 1: a column `image` needs `col_px` and `row_px` (one row per measurement)")
+        long_rows = {}  # id -> (index into the lists, first line, the row's point fields)
         for rec in reader:
             ln = reader.line_num
             try:
-                ll.append(tuple(float(rec[c]) for c in (*xy, "h_m")))
+                xyh = tuple(float(rec[c]) for c in (*xy, "h_m"))
             except (TypeError, ValueError):
                 raise CLIError(f"{path}: line {ln}: {', '.join(xy)}, h_m must be numbers") from None
+            if long:
+                k, cr = _long_measurement(path, ln, rec, n_images)
+                fields = (xyh, *(rec.get(c) or "" for c in ("sigma_e_m", "sigma_n_m", "sigma_u_m", "role", "datum",
+                                                            "sigma_px")))
+                if rec["id"] in long_rows:
+                    i, ln0, fields0 = long_rows[rec["id"]]
+                    if fields != fields0:
+                        raise CLIError(f"{path}: line {ln}: point {rec['id']!r}: its coordinates, sigmas, role or "
+                                       f"datum differ from line {ln0} (one point, one set of values)")
+                    if k in meas[i]:
+                        raise CLIError(f"{path}: line {ln}: point {rec['id']!r} is measured twice in image {k}")
+                    meas[i][k] = cr
+                    continue
+                long_rows[rec["id"]] = (len(ids), ln, fields)
+            ll.append(xyh)
             obs = {}
-            for k in range(n_images):
+            if long:
+                obs[k] = cr
+            for k in range(n_images if not long else 0):
                 names = [(f"col_px_{k}", f"row_px_{k}")] + ([("col_px", "row_px")] if n_images == 1 else [])
                 for cn, rn in names:
                     has_c, has_r = rec.get(cn) not in (None, ""), rec.get(rn) not in (None, "")
@@ -605,6 +628,23 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
     except ValueError as exc:
         raise CLIError(f"{path}: {exc}") from exc
     return pts, obs, datums, source
+
+
+def _long_measurement(path, ln, rec, n_images):
+    """(image, (col, row)) of one row of a long-layout GCP CSV; errors name the line and field."""
+    try:
+        k = int(rec["image"])
+    except (TypeError, ValueError):
+        raise CLIError(f"{path}: line {ln}: field `image`: not an integer: {rec['image']!r}") from None
+    if not 0 <= k < n_images:
+        raise CLIError(f"{path}: line {ln}: field `image`: {k} is not in 0..{n_images - 1} (one per RPC file)")
+    try:
+        cr = (float(rec["col_px"]), float(rec["row_px"]))
+    except (TypeError, ValueError):
+        raise CLIError(f"{path}: line {ln}: field `col_px`/`row_px`: not a number") from None
+    if not np.isfinite(cr).all():
+        raise CLIError(f"{path}: line {ln}: field `col_px`/`row_px`: not finite")
+    return k, cr
 
 
 def _crs_transformer(crs: str):

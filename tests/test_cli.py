@@ -450,3 +450,35 @@ def test_intersect_reads_the_wide_layout_too(tmp_path):
     main(["intersect", *rpcs, "--csv", str(f), "--out", str(tmp_path / "a.csv")])
     main(["intersect", *rpcs, "--csv", str(w), "--out", str(tmp_path / "b.csv")])
     assert (tmp_path / "a.csv").read_text() == (tmp_path / "b.csv").read_text()
+
+
+def test_refine_reads_the_long_layout_too(tmp_path):
+    """The QuickBird GCPs as one row per measurement (id, lon_deg, lat_deg, h_m, image, col_px,
+    row_px) read to the same points and measurements as the GeoJSON; a point whose rows disagree
+    is refused with both lines."""
+    import json
+
+    from estimation.cli import CLIError, read_gcps
+
+    gj = rpc_path("orthority_qb02_basic1b_gcps.geojson")
+    feats = json.loads(gj.read_text())["features"]
+    lines = ["id,lon_deg,lat_deg,h_m,image,col_px,row_px"]
+    for i, f in enumerate(feats):
+        lo, la, h = f["geometry"]["coordinates"]
+        c, r = f["properties"]["ji"]
+        lines.append(f"{f['properties'].get('id', f'g{i}')},{lo!r},{la!r},{h!r},0,{c!r},{r!r}")
+    g = tmp_path / "long.csv"
+    g.write_text("\n".join(lines) + "\n")
+    a_pts, a_obs, *_ = read_gcps(str(gj), 1)
+    b_pts, b_obs, *_ = read_gcps(str(g), 1)
+    np.testing.assert_array_equal(a_pts.lat_deg, b_pts.lat_deg)
+    np.testing.assert_array_equal(a_obs.col, b_obs.col)
+    assert list(a_pts.ids) == list(b_pts.ids)
+    # two images, one row each, for one point; then a disagreement
+    two = tmp_path / "two.csv"
+    two.write_text("id,lon_deg,lat_deg,h_m,image,col_px,row_px\np,1,2,3,0,10,20\np,1,2,3,1,11,21\n")
+    pts, obs, *_ = read_gcps(str(two), 2)
+    assert len(pts.ids) == 1 and obs.image.tolist() == [0, 1] and obs.col.tolist() == [10.0, 11.0]
+    two.write_text("id,lon_deg,lat_deg,h_m,image,col_px,row_px\np,1,2,3,0,10,20\np,1,2,4,1,11,21\n")
+    with pytest.raises(CLIError, match="line 3: point 'p': its coordinates.*differ from line 2"):
+        read_gcps(str(two), 2)

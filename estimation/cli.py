@@ -316,18 +316,9 @@ def _read_wide_measurements(path, reader, n_images):
         seen[pid] = ln
         c, r = np.full(n_images, np.nan), np.full(n_images, np.nan)
         for k in range(n_images):
-            cv, rv = rec.get(f"col_px_{k}"), rec.get(f"row_px_{k}")
-            has_c, has_r = cv not in (None, ""), rv not in (None, "")
-            if has_c != has_r:
-                raise CLIError(f"{path}: line {ln}: point {pid!r}: `{'col' if has_c else 'row'}_px_{k}` is given "
-                               f"but `{'row' if has_c else 'col'}_px_{k}` is empty: give both or neither")
-            if has_c:
-                try:
-                    c[k], r[k] = float(cv), float(rv)
-                except ValueError:
-                    raise CLIError(f"{path}: line {ln}: field `col_px_{k}`/`row_px_{k}`: not a number") from None
-                if not (np.isfinite(c[k]) and np.isfinite(r[k])):
-                    raise CLIError(f"{path}: line {ln}: field `col_px_{k}`/`row_px_{k}`: not finite")
+            cr = _pixel_pair(path, ln, rec, f"col_px_{k}", f"row_px_{k}", pid)
+            if cr is not None:
+                c[k], r[k] = cr
         sg = 1.0
         if has_sigma:
             try:
@@ -553,17 +544,9 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
             for k in range(n_images if not long else 0):
                 names = [(f"col_px_{k}", f"row_px_{k}")] + ([("col_px", "row_px")] if n_images == 1 else [])
                 for cn, rn in names:
-                    has_c, has_r = rec.get(cn) not in (None, ""), rec.get(rn) not in (None, "")
-                    if has_c != has_r:
-                        raise CLIError(f"{path}: line {ln}: point {rec['id']!r}: `{cn if has_c else rn}` is given "
-                                       f"but `{rn if has_c else cn}` is empty: give both or neither")
-                    if has_c:
-                        try:
-                            obs[k] = (float(rec[cn]), float(rec[rn]))
-                        except ValueError:
-                            raise CLIError(f"{path}: line {ln}: field `{cn}`/`{rn}`: not a number") from None
-                        if not np.isfinite(obs[k]).all():
-                            raise CLIError(f"{path}: line {ln}: field `{cn}`/`{rn}`: not finite")
+                    cr = _pixel_pair(path, ln, rec, cn, rn, rec["id"])
+                    if cr is not None:
+                        obs[k] = cr
             s = None
             if rec.get("sigma_e_m") not in (None, ""):
                 try:
@@ -628,6 +611,24 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
     except ValueError as exc:
         raise CLIError(f"{path}: {exc}") from exc
     return pts, obs, datums, source
+
+
+def _pixel_pair(path, ln, rec, cn, rn, pid):
+    """(col, row) from a CSV record's columns ``cn``, ``rn``, or None where both are empty; one of
+    them alone, a word or a non-finite value is refused naming the line, the point and the field."""
+    has_c, has_r = rec.get(cn) not in (None, ""), rec.get(rn) not in (None, "")
+    if has_c != has_r:
+        raise CLIError(f"{path}: line {ln}: point {pid!r}: `{cn if has_c else rn}` is given but "
+                       f"`{rn if has_c else cn}` is empty: give both or neither")
+    if not has_c:
+        return None
+    try:
+        cr = (float(rec[cn]), float(rec[rn]))
+    except ValueError:
+        raise CLIError(f"{path}: line {ln}: field `{cn}`/`{rn}`: not a number") from None
+    if not np.isfinite(cr).all():
+        raise CLIError(f"{path}: line {ln}: field `{cn}`/`{rn}`: not finite")
+    return cr
 
 
 def _long_measurement(path, ln, rec, n_images):

@@ -1043,7 +1043,7 @@ def _cmd_triangulate(args) -> int:
     from estimation.triangulation import read_block, triangulate
 
     try:
-        block = read_block(args.block)
+        block = read_block(args.block, default_sigma_px=args.sigma_px or 1.0)
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise CLIError(f"{args.block}: {exc}") from exc
     final = Path(args.out)
@@ -1122,9 +1122,9 @@ def _triangulate_into(args, block, r, out, final) -> int:
     params = [{"image": im.id, **{n: {"value": float(v), "sd": float(sd)}
                                    for n, v, sd in zip(im.param_names, im.values, im.sigmas)}} for im in r.images]
     warnings = list(r.warnings)
-    if block_sigma_implicit(args.block):
-        warnings.insert(0, "image measurement sigma not given for every observation (no `sigma_px`): 1 px assumed "
-                           "where missing (see the variance components)")
+    if args.sigma_px is None and block_sigma_implicit(args.block):
+        warnings.insert(0, "image measurement sigma not given for every observation (no `sigma_px`, no --sigma-px): "
+                           "1 px assumed where missing (see the variance components)")
     sections = [_warnings_section(warnings), _variance_section(r), _parameter_section(r), _prior_dominated_section(r),
                 _models_section(refined), _rejected_section(rejected, dropped),
                 {"title": "Heights", "note": f"Input point heights: {_block_datum(args.block)} (converted on reading). "
@@ -1480,6 +1480,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also write an RPC (_rpc.txt, fitted to the adjusted model, Tao and Hu) for every rigorous "
                         "image, for GDAL users")
     a.add_argument("--overwrite", action="store_true", help="write into a non-empty --out folder")
+    a.add_argument("--sigma-px", type=_positive(float), default=None,
+                   help="image measurement sigma, pixels, of the observations without `sigma_px` (default 1, with "
+                        "a warning)")
     a.add_argument("--variance-components", default="off", choices=("off", "test", "always"),
                    help="the measurement sigma of each sensor kind is always estimated and reported; `test` re-runs "
                         "the adjustment with the sigmas the data contradict replaced by their estimates, `always` "

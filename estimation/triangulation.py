@@ -563,7 +563,7 @@ def _sigmas_to_json(s):
     return [float(x) for x in np.asarray(s).ravel()]
 
 
-def read_block(path) -> Block:
+def read_block(path, *, default_sigma_px: float = 1.0) -> Block:
     """Read a block file (JSON).
 
     Layout (``"format": "sensorgraph-block/2"``, or ``/1``, which has no
@@ -604,6 +604,7 @@ def read_block(path) -> Block:
     ``prior_sigmas``: null (defaults), "free", an object of keywords or a list.
     ``frame`` may be omitted when the rigorous support files carry it (all
     must agree) or the block holds only RPC images.
+    An observation without ``sigma_px`` gets ``default_sigma_px`` (pixels).
 
     Raises
     ------
@@ -734,7 +735,7 @@ def read_block(path) -> Block:
             raise ValueError(f"{w}: point {pt!r} is measured twice in image {im!r} "
                              f"(also observations[{seen[pt, im]}])")
         seen[pt, im] = n
-        sig = _finite_float(e.get("sigma_px", 1.0), f"{w}: `sigma_px`")
+        sig = _finite_float(e.get("sigma_px", default_sigma_px), f"{w}: `sigma_px`")
         if not sig > 0:
             raise ValueError(f"{w}: `sigma_px` must be > 0 pixels, got {e.get('sigma_px')!r}")
         rows.append((pidx[pt], iidx[im], _finite_float(_need(e, "col_px", w), f"{w}: `col_px`"),

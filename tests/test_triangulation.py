@@ -971,6 +971,14 @@ def test_triangulate_command_line_warns_and_reports_variance_components(tmp_path
                  "--variance-components", "test"]) == 0
     rep = _json.loads((tmp_path / "t" / "report.json").read_text())
     assert rep["covariance_basis"].startswith("a-posteriori") and rep["variance_components"][0]["applied"]
+    # --sigma-px states the sigma of the observations without one: no warning, the factor near 1
+    capsys.readouterr()
+    assert main(["triangulate", str(tmp_path / "b.json"), "--out", str(tmp_path / "s"), "--sigma-px",
+                 repr(sigma)]) == 0
+    rep = _json.loads((tmp_path / "s" / "report.json").read_text())
+    assert not any("1 px assumed" in w for w in rep["warnings"]) and "1 px assumed" not in capsys.readouterr().err
+    vc = rep["variance_components"][0]
+    assert abs(vc["variance_factor"] - 1.0) < 4 * vc["sd"], vc
 
 
 def test_triangulate_command_line_reports_how_each_model_was_written(tmp_path):

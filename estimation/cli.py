@@ -827,13 +827,34 @@ def _cmd_refine(args) -> int:
     check_ground_domain(models, pts, obs, args.rpc)
     final = Path(args.out)
     stems = unique_names(_model_stem(f) for f in args.rpc)
+    said = _Said()
     with staged_folder(final, overwrite=args.overwrite, inputs=[*args.rpc, args.gcps]) as out:
-        return _refine_into(args, models, pts, obs, datums, sigma_source, stems, out, final)
+        rc = _refine_into(args, models, pts, obs, datums, sigma_source, stems, out, final, said)
+    said.emit()  # after the folder is in place: a closed standard output cannot lose it
+    return rc
 
 
-def _refine_into(args, models, pts, obs, datums, sigma_source, stems, out, final) -> int:
+class _Said:
+    """What a command says on stdout/stderr, held until its output folder is in place."""
+
+    def __init__(self):
+        self.lines = []
+
+    def out(self, text):
+        self.lines.append((sys.stdout, text))
+
+    def err(self, text):
+        self.lines.append((sys.stderr, text))
+
+    def emit(self):
+        for stream, text in self.lines:
+            print(text, file=stream)
+
+
+def _refine_into(args, models, pts, obs, datums, sigma_source, stems, out, final, said) -> int:
     """`_cmd_refine` once its inputs are read: computes, then writes into the staging folder
-    ``out`` (reports name the files in ``final``, where they are moved on success)."""
+    ``out`` (reports name the files in ``final``, where they are moved on success); what it says
+    goes to ``said``."""
     from estimation.degeneracy import RankDeficiencyError
     from estimation.refinement import refine_compensation, refine_ground_polynomial, refine_refit
 
@@ -903,10 +924,10 @@ def _refine_into(args, models, pts, obs, datums, sigma_source, stems, out, final
     (out / "report.json").write_text(json_text(report))
     _refine_html(report, r, check, args, out)
     for w in warnings:
-        print(f"sensorgraph: warning: {w}", file=sys.stderr)
+        said.err(f"sensorgraph: warning: {w}")
     b, a = report.get("gcp_rms_px_before"), report.get("gcp_rms_px_after")
     where = f"report: {final / 'report.json'}, {final / 'report.html'}"
-    print(f"GCP residuals {b:.3f} px RMS before, {a:.3f} px after; {where}" if b is not None else where)
+    said.out(f"GCP residuals {b:.3f} px RMS before, {a:.3f} px after; {where}" if b is not None else where)
     return 0
 
 
@@ -964,8 +985,10 @@ def _refine_html(report, r, check, args, out) -> dict:
 def _cmd_demo(args) -> int:
     from estimation.demo import run_demo
 
+    said = _Said()
     with staged_folder(args.out, overwrite=args.overwrite) as stage:
-        run_demo(stage, seed=args.seed, announce_dir=args.out)
+        run_demo(stage, seed=args.seed, announce_dir=args.out, say=said.out)
+    said.emit()  # after the folder is in place: a closed standard output cannot lose it
     return 0
 
 
@@ -1051,6 +1074,7 @@ def _cmd_triangulate(args) -> int:
     say = _progress(args)
     say(f"{args.block}: {len(block.images)} images, {len(block.points.ids)} points, "
         f"{block.observations.point.size} observations")
+    said = _Said()
     with staged_folder(final, overwrite=args.overwrite, inputs=inputs) as out:
         try:
             r = triangulate(block, robust=None if args.robust == "none" else args.robust,
@@ -1060,7 +1084,9 @@ def _cmd_triangulate(args) -> int:
             raise CLIError(str(exc)) from exc
         _refuse_failed_block(r, block, args)
         say("adjusted; writing the models and the report")
-        return _triangulate_into(args, block, r, out, final)
+        rc = _triangulate_into(args, block, r, out, final, said)
+    said.emit()  # after the folder is in place: a closed standard output cannot lose it
+    return rc
 
 
 def _progress(args):
@@ -1097,7 +1123,7 @@ def _refuse_failed_block(r, block, args) -> None:
             + ": a wrong model, image order or measurement convention rather than blunders; nothing written")
 
 
-def _triangulate_into(args, block, r, out, final) -> int:
+def _triangulate_into(args, block, r, out, final, said) -> int:
     """`_cmd_triangulate` after a successful adjustment: writes into the staging folder ``out``
     (the reports name the files in ``final``, where they are moved)."""
     from estimation.report import accuracy_report, to_markdown, write_report
@@ -1171,13 +1197,14 @@ def _triangulate_into(args, block, r, out, final) -> int:
                         *(f"{x:.4f}" for x in sig[i]),
                         *(repr(float(C[i, a, b])) for a, b in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))),
                         f"{rel[i]:.1f}", flag])
-    print(to_markdown(rep))
+    said.out(to_markdown(rep))
     for w in warnings:
-        print(f"sensorgraph: warning: {w}", file=sys.stderr)
-    print(f"{len(r.rejected)} observation(s) rejected"
-          + (f" ({sum(not x.located for x in r.rejected)} with {len(r.unlocatable_points)} point(s) whose blunder "
-             f"could not be located: {', '.join(r.unlocatable_points[:10])})" if r.unlocatable_points else "")
-          + f"; report written to {(final / Path(paths['html']).name).resolve()}")
+        said.err(f"sensorgraph: warning: {w}")
+    said.out(f"{len(r.rejected)} observation(s) rejected"
+             + (f" ({sum(not x.located for x in r.rejected)} with {len(r.unlocatable_points)} point(s) whose "
+                f"blunder could not be located: {', '.join(r.unlocatable_points[:10])})" if r.unlocatable_points
+                else "")
+             + f"; report written to {(final / Path(paths['html']).name).resolve()}")
     return 0
 
 
@@ -1550,7 +1577,7 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:
         if args.debug:
             raise
-        where = exc.filename if exc.filename is not None else "?"
+        where = exc.filename if exc.filename is not None else "standard output or error"
         print(f"sensorgraph: error: {where}: {exc.strerror or exc}", file=sys.stderr)
         return EXIT_USAGE
     except Exception as exc:  # an internal error: one line, the traceback with --debug

@@ -24,11 +24,13 @@ DEMO_DATA = Path(__file__).resolve().parents[1] / "studies" / "data"
 
 
 def run_demo(out_dir="sensorgraph_demo", *, seed: int = 2013, n_gcp: int = 5, n_tie: int = 30, n_check: int = 12,
-             sigma_px: float = 0.5, bias_m: float = 10.0, verbose: bool = True, announce_dir=None) -> dict:
+             sigma_px: float = 0.5, bias_m: float = 10.0, verbose: bool = True, announce_dir=None,
+             say=print) -> dict:
     """Run the demo; returns a dict of output paths and headline numbers.
 
     ``announce_dir``: the folder the last printed line names (default ``out_dir``), for a
-    caller that writes into a staging folder and moves its files there afterwards."""
+    caller that writes into a staging folder and moves its files there afterwards; ``say``
+    prints each line (default `print`; a caller may hold them until its folder is in place)."""
     from factors import read_rpc, write_rpc_txt
     from .simulate import biased_rpc, rpc_block
 
@@ -117,9 +119,9 @@ def run_demo(out_dir="sensorgraph_demo", *, seed: int = 2013, n_gcp: int = 5, n_
     )
     paths = write_report(rep, out)
     if verbose:
-        print(to_markdown(rep))
-        print(f"simulated vendor bias (px): {np.round(bias_px, 2).tolist()}; estimated: "
-              f"{np.round(res.params_px, 2).tolist()}")
-        print(f"report written to {(Path(announce_dir or out) / Path(paths['html']).name).resolve()}")
+        say(to_markdown(rep))
+        say(f"simulated vendor bias (px): {np.round(bias_px, 2).tolist()}; estimated: "
+            f"{np.round(res.params_px, 2).tolist()}")
+        say(f"report written to {(Path(announce_dir or out) / Path(paths['html']).name).resolve()}")
     return {"out": str(out), **paths, "check_rmse_enu_m": res.check.rmse_enu_m.tolist(),
             "gcp_rms_px_before": res.gcp_rms_px_before, "gcp_rms_px_after": res.gcp_rms_px_after}

@@ -324,3 +324,22 @@ def test_broken_pipe_is_quiet(tmp_path):
     rc = p.wait(timeout=120)
     assert "Traceback" not in err and "Error" not in err, err
     assert rc == 141, (rc, err)
+
+
+@pytest.mark.parametrize("command", ["triangulate", "demo"])
+def test_a_closed_standard_output_loses_no_results(tmp_path, command):
+    """`sensorgraph triangulate BLOCK --out D | head -1` (and the demo): the reader goes away
+    after one line, the command stops quietly with status 141, and D holds the whole result."""
+    from studies.make_example_block import OUT
+
+    out = tmp_path / "d"
+    args = (["triangulate", str(OUT / "block.json")] if command == "triangulate" else ["demo"]) + ["--out", str(out)]
+    p = subprocess.Popen([sys.executable, "-m", "estimation.cli", "--quiet", *args], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE)
+    p.stdout.readline()
+    p.stdout.close()
+    err = p.stderr.read().decode()
+    rc = p.wait(timeout=300)
+    assert rc in (0, 141) and "Traceback" not in err, (rc, err)
+    assert (out / "report.json").exists() and (out / "report.html").exists()
+    json.loads((out / "report.json").read_text())

@@ -851,6 +851,24 @@ class _Said:
             print(text, file=stream)
 
 
+MAX_FIT_RMS_PX = 10.0  # GCP residuals after a bias compensation beyond this: not a refinement
+MAX_SIGMA_SCALE = 10.0  # ... when also this many times the measurement sigma
+
+
+def _refuse_failed_fit(r, args) -> None:
+    """Fail (exit 1, nothing written) when the compensated models do not fit the GCPs: residuals
+    of tens of pixels after the correction, many times the measurement sigma, mean a wrong image
+    order, model, coordinate system or pixel convention, not a refinement."""
+    meas = next((c for c in r.variance_components if c.group == "image measurements"), None)
+    scale = meas.sigma_scale if meas is not None and np.isfinite(meas.factor) else float("nan")
+    if r.gcp_rms_px_after > MAX_FIT_RMS_PX and not scale <= MAX_SIGMA_SCALE:
+        raise CommandFailed(
+            f"{args.gcps}: the refined models do not fit the GCPs: {r.gcp_rms_px_after:.3g} px RMS after the "
+            f"{args.method} correction ({r.gcp_rms_px_before:.3g} px before), {scale:.3g} x the measurement sigma: "
+            "a wrong image order (the RPC files in the order of the GCP columns?), model, coordinate system or "
+            "pixel convention rather than a bias; nothing written")
+
+
 def _refine_into(args, models, pts, obs, datums, sigma_source, stems, out, final, said) -> int:
     """`_cmd_refine` once its inputs are read: computes, then writes into the staging folder
     ``out`` (reports name the files in ``final``, where they are moved on success); what it says
@@ -877,6 +895,7 @@ def _refine_into(args, models, pts, obs, datums, sigma_source, stems, out, final
                           variance_factor=r.variance_factor, measurement_sigma_px_source=sigma_source)
             report.update(_compensation_report(r, args.rpc))
             warnings += [_image_names(w, args.rpc) for w in r.warnings]
+            _refuse_failed_fit(r, args)
             written = []
             for m, (src, fm) in enumerate(zip(args.rpc, r.models)):
                 if fm is None:

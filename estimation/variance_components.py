@@ -320,6 +320,8 @@ def _helmert(solve, state, scales, apply, factor, max_iter, tol):
         with np.errstate(divide="ignore", invalid="ignore"):
             factor = np.where(r > 0, np.asarray(wss, float) / r, np.nan)
         factor = np.where(apply, factor, 1.0)
+        if not np.all(np.isfinite(factor) & (factor > 0)):  # a group's redundancy vanished: stop there
+            return state, scales, r, False
         if np.all(np.abs(factor[apply] - 1.0) < tol):
             return state, np.where(apply, scales * factor, scales), r, True
     return state, np.where(apply, scales * factor, scales), r, False

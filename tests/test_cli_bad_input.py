@@ -92,6 +92,22 @@ def files(tmp_path_factory):
     f["gcps_role"].write_text("id,lon_deg,lat_deg,h_m,col_px_0,row_px_0,role\n" + "".join(
         f"{r[0]},{r[1]!r},{r[2]!r},{r[3]!r},{r[4]!r},{r[5]!r},{'control' if i == 3 else 'gcp'}\n"
         for i, r in enumerate(rows)))
+    # a tri-stereo GCP file (simulated on the real Pleiades RPCs) for the wrong-order case
+    from factors import read_rpc
+    from studies.scenes import rpc_block
+
+    tri = [rpc_path(f"s2p_phr1a_calanques{i}_RPC.XML") for i in (1, 2, 3)]
+    pts, obs = rpc_block([read_rpc(t) for t in tri], np.random.default_rng(5), n_gcp=8, n_check=0, n_tie=0,
+                         sigma_px=0.5)
+    lines = ["id,lon_deg,lat_deg,h_m," + ",".join(f"col_px_{k},row_px_{k}" for k in range(3))]
+    for i, pid in enumerate(pts.ids):
+        px = {int(m): (float(c), float(r)) for p, m, c, r in zip(obs.point, obs.image, obs.col, obs.row) if p == i}
+        lines.append(f"{pid},{float(pts.lon_deg[i])!r},{float(pts.lat_deg[i])!r},{float(pts.h_m[i])!r},"
+                     + ",".join(f"{px[k][0]!r},{px[k][1]!r}" for k in range(3)))
+    f["tri_gcps"] = d / "tri_gcps.csv"
+    f["tri_gcps"].write_text("\n".join(lines) + "\n")
+    f["tri"] = " ".join(str(t) for t in tri)
+    f["tri_wrong"] = " ".join(str(t) for t in (tri[2], tri[0], tri[1]))
     f["full"] = d / "full_out"
     f["full"].mkdir()
     (f["full"] / "old.txt").write_text("an earlier result\n")
@@ -203,6 +219,10 @@ CASES = [
      r"--crs is for CSV files", (NEW,)),
     ("refine: --crs without x, y columns", "refine {qb} --gcps {gcps} --crs EPSG:32631 --out " + NEW, 2,
      r"missing column\(s\) x, y", (NEW,)),
+    ("refine: RPC files in the wrong order", "refine {tri_wrong} --gcps {tri_gcps} --out " + NEW, 1,
+     r"failed: .*do not fit the GCPs.*wrong image order.*nothing written", (NEW,)),
+    ("refine: the same files in the right order (the control)", "refine {tri} --gcps {tri_gcps} --out "
+     "{dir}/tri_ok", 0, None, ()),
     ("refine: unknown role", "refine {qb} --gcps {gcps_role} --out " + NEW, 2, r"role must be .*'control'",
      (NEW,)),
     ("triangulate: not JSON", "triangulate {block_text} --out " + NEW, 2, r"block_text\.json: not JSON", (NEW,)),
@@ -234,7 +254,7 @@ def _snapshot(d):
 def test_bad_input(case, files, capsys):
     name, argv, status, pattern, absent = case
     fill = {k: str(v) for k, v in files.items()}
-    args = [a.format(**fill) for a in argv.split()]
+    args = argv.format(**fill).split()
     before = _snapshot(files["dir"])
     try:
         rc = main(args)

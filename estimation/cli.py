@@ -49,6 +49,7 @@ from .cli_output import (
     json_text,
     output_file,
     staged_folder,
+    StrictDictReader,
     text_stream,
     unique_names,
 )
@@ -64,7 +65,7 @@ def _read_columns(path: str, names: tuple[str, ...], ids: list | None = None) ->
     With a list ``ids``, the first of `ID_COLUMNS` the file has is appended to it (its name
     first), row by row."""
     with text_stream(path) as f:
-        reader = csv.DictReader(f)
+        reader = StrictDictReader(f, path)
         if reader.fieldnames is None:
             raise CLIError(f"{path}: empty file, expected a header with {', '.join(names)}")
         missing = [n for n in names if n not in reader.fieldnames]
@@ -88,6 +89,8 @@ def _read_columns(path: str, names: tuple[str, ...], ids: list | None = None) ->
                 if not np.isfinite(x):
                     raise CLIError(f"{path}: line {reader.line_num}: field `{n}`: not finite: {v!r}")
                 cols[n].append(x)
+    if not cols[names[0]]:
+        raise CLIError(f"{path}: no data rows after the header")
     return [np.array(cols[n]) for n in names]
 
 
@@ -255,7 +258,7 @@ def _read_measurements(path: str, n_images: int):
     `refine` (``point_id, col_px_0, row_px_0, col_px_1, ...``) is read too."""
     need = ("point_id", "image", "col_px", "row_px")
     with text_stream(path) as f:
-        reader = csv.DictReader(f)
+        reader = StrictDictReader(f, path)
         if reader.fieldnames is None:
             raise CLIError(f"{path}: empty file, expected a header with {', '.join(need)}[, sigma_px]")
         if "image" not in reader.fieldnames and any(n.startswith("col_px_") for n in reader.fieldnames):
@@ -284,13 +287,15 @@ def _read_measurements(path: str, n_images: int):
                 if not np.isfinite(x) or (name == "sigma_px" and x <= 0):
                     raise CLIError(f"{path}: line {ln}: field `{name}`: must be finite{' and > 0' if name == 'sigma_px' else ''}: {rec[name]!r}")
                 vals.append(x)
-            pid = rec["point_id"]
+            pid = _point_id(path, reader.line_num, rec, "point_id")
             i = ids.setdefault(pid, len(ids))
             if (i, m) in pairs:
                 raise CLIError(f"{path}: line {ln}: point {pid!r} is measured twice in image {m}")
             pairs.add((i, m))
             obs.append((i, m, *vals) if has_sigma else (i, m, *vals, 1.0))
     N = len(ids)
+    if N == 0:
+        raise CLIError(f"{path}: no data rows after the header")
     col = np.full((N, n_images), np.nan)
     row = np.full((N, n_images), np.nan)
     sig = np.ones((N, n_images))
@@ -310,7 +315,7 @@ def _read_wide_measurements(path, reader, n_images):
     seen = {}
     for rec in reader:
         ln = reader.line_num
-        pid = rec["point_id"]
+        pid = _point_id(path, ln, rec, "point_id")
         if pid in seen:
             raise CLIError(f"{path}: line {ln}: point {pid!r} is given twice (also line {seen[pid]})")
         seen[pid] = ln
@@ -331,6 +336,8 @@ def _read_wide_measurements(path, reader, n_images):
         cols.append(c)
         rows.append(r)
         sigs.append(np.full(n_images, sg))
+    if not ids:
+        raise CLIError(f"{path}: no data rows after the header")
     shape = (len(ids), n_images)
     return (ids, np.array(cols).reshape(shape), np.array(rows).reshape(shape), np.array(sigs).reshape(shape),
             has_sigma)
@@ -503,7 +510,7 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
             role.append(pr.get("role", "gcp"))
             meas.append(obs)
     else:
-        reader = csv.DictReader(text.splitlines())
+        reader = StrictDictReader(text.splitlines(), path)
         if reader.fieldnames is None:
             raise CLIError(f"{path}: empty file")
         need = ("id", *xy, "h_m")
@@ -553,7 +560,7 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
                     s = [float(rec[c]) for c in ("sigma_e_m", "sigma_n_m", "sigma_u_m")]
                 except (TypeError, ValueError):
                     raise CLIError(f"{path}: line {ln}: sigma_e_m, sigma_n_m, sigma_u_m must be numbers") from None
-            ids.append(rec["id"])
+            ids.append(_point_id(path, ln, rec, "id"))
             datums.append(row_datum(rec.get("datum"), f"{path}: line {ln}"))
             spx.append(point_sigma(rec.get("sigma_px"), f"{path}: line {ln}"))
             sig.append(s)
@@ -611,6 +618,14 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
     except ValueError as exc:
         raise CLIError(f"{path}: {exc}") from exc
     return pts, obs, datums, source
+
+
+def _point_id(path, ln, rec, column) -> str:
+    """A CSV row's point identifier, stripped; an empty one is refused naming the line."""
+    pid = (rec.get(column) or "").strip()
+    if not pid:
+        raise CLIError(f"{path}: line {ln}: field `{column}`: empty (every point needs an identifier)")
+    return pid
 
 
 def _pixel_pair(path, ln, rec, cn, rn, pid):

@@ -1,7 +1,9 @@
 """Inputs read strictly and outputs that never lose data, for the command line.
 
 `text_stream` reads a text input (UTF-8, with or without a byte-order mark) and
-names the file and line of an undecodable byte.
+names the file and line of an undecodable byte; `StrictDictReader` reads its CSV
+rows refusing repeated header names and rows with more or fewer fields than the
+header (a decimal comma, a missing value), naming the line.
 
 Every file a subcommand writes goes through here:
 
@@ -21,6 +23,7 @@ Errors are `CLIError` (exit status 2) naming the option and the path.
 from __future__ import annotations
 
 import contextlib
+import csv
 import io
 import json
 import math
@@ -29,7 +32,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
-__all__ = ["CLIError", "CommandFailed", "atomic_file", "atomic_path", "json_text", "output_file", "same_file",
+__all__ = ["StrictDictReader", "CLIError", "CommandFailed", "atomic_file", "atomic_path", "json_text", "output_file", "same_file",
            "staged_folder", "text_stream", "unique_names"]
 
 
@@ -60,6 +63,44 @@ def text_stream(path) -> io.StringIO:
         raise CLIError(f"{path}: line {line}: not UTF-8 text (byte 0x{data[exc.start]:02x}); save the file as "
                        "UTF-8") from None
     return io.StringIO(text, newline=None)
+
+
+class StrictDictReader(csv.DictReader):
+    """`csv.DictReader` over a CSV input that refuses what the plain one lets pass silently.
+
+    Parameters
+    ----------
+    f : iterable of str
+        The rows (e.g. `text_stream`).
+    path : str
+        The file, named in the messages.
+
+    Raises
+    ------
+    CLIError
+        A header naming a column twice (the plain reader keeps the last); a row with more
+        fields than the header (the plain reader drops them: a decimal comma shifts every
+        value) or fewer (a missing value), naming the line and the counts.
+    """
+
+    def __init__(self, f, path):
+        super().__init__(f)
+        self.path = path
+        names = self.fieldnames
+        if names is not None:
+            seen = set()
+            for n in names:
+                if n in seen:
+                    raise CLIError(f"{path}: line 1: column `{n}` is named twice in the header")
+                seen.add(n)
+
+    def __next__(self):
+        rec = super().__next__()
+        if None in rec or any(v is None for v in rec.values()):
+            n = len(rec.get(None) or ()) + sum(v is not None for k, v in rec.items() if k is not None)
+            raise CLIError(f"{self.path}: line {self.line_num}: {n} field(s), the header has {len(self.fieldnames)} "
+                           "(a decimal comma, a missing or an extra value?)")
+        return rec
 
 
 def same_file(a, b) -> bool:

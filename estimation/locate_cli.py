@@ -30,7 +30,7 @@ import sys
 import numpy as np
 
 from .cli import _load
-from .cli_output import CLIError, atomic_file, output_file, text_stream
+from .cli_output import CLIError, StrictDictReader, atomic_file, output_file, text_stream
 
 __all__ = ["add_locate_parser", "cmd_locate", "read_pixels", "write_points"]
 
@@ -45,7 +45,7 @@ def read_pixels(path: str):
     """
     need = ("point_id", "col_px", "row_px")
     with text_stream(path) as f:
-        reader = csv.DictReader(f)
+        reader = StrictDictReader(f, path)
         if reader.fieldnames is None:
             raise CLIError(f"{path}: empty file, expected a header with {', '.join(need)}[, sigma_px]")
         missing = [n for n in need if n not in reader.fieldnames]

@@ -49,6 +49,18 @@ def files(tmp_path_factory):
     f["latin1"].write_bytes(b"lon_deg,lat_deg,h_m\n5.5,43.25,100\n5.5,43.25,100 # caf\xe9\n")
     f["badnum"] = d / "badnum.csv"
     f["badnum"].write_text("lon_deg,lat_deg,h_m\n5.5,43.25,100\n5.5,north,100\n")
+    f["dupcol"] = d / "dupcol.csv"
+    f["dupcol"].write_text("lon_deg,lat_deg,h_m,lat_deg\n5.5,43.25,100,43.3\n")
+    f["comma"] = d / "comma.csv"
+    f["comma"].write_text("lon_deg,lat_deg,h_m\n5.5,43.25,100\n5,5,43.27,100\n")
+    f["short"] = d / "short.csv"
+    f["short"].write_text("lon_deg,lat_deg,h_m\n5.5,43.25\n")
+    f["header_only"] = d / "header_only.csv"
+    f["header_only"].write_text("lon_deg,lat_deg,h_m\n")
+    f["meas_header"] = d / "meas_header.csv"
+    f["meas_header"].write_text("point_id,image,col_px,row_px\n")
+    f["meas_noid"] = d / "meas_noid.csv"
+    f["meas_noid"].write_text("point_id,image,col_px,row_px\n,0,100,200\n,1,110,190\n")
     f["existing"] = d / "existing.csv"
     f["existing"].write_text("keep me\n")
     # measurements for intersect
@@ -172,6 +184,15 @@ CASES = [
     ("project: not UTF-8", "rpc project {rpc} --csv {latin1}", 2, r"latin1\.csv: line 3: not UTF-8", ()),
     ("project: word in a number field", "rpc project {rpc} --csv {badnum}", 2,
      r"badnum\.csv: line 3: field `lat_deg`", ()),
+    ("project: a column named twice", "rpc project {rpc} --csv {dupcol}", 2, r"line 1: column `lat_deg` is named "
+     "twice", ()),
+    ("project: a decimal comma", "rpc project {rpc} --csv {comma}", 2, r"comma\.csv: line 3: 4 field\(s\), the "
+     "header has 3", ()),
+    ("project: a missing value", "rpc project {rpc} --csv {short}", 2, r"short\.csv: line 2: 2 field\(s\)", ()),
+    ("project: no data rows", "rpc project {rpc} --csv {header_only}", 2, r"no data rows", ()),
+    ("intersect: no data rows", "intersect --rpc {rpc} --rpc {rpc} --csv {meas_header}", 2, r"no data rows", ()),
+    ("intersect: empty point id", "intersect --rpc {rpc} --rpc {rpc} --csv {meas_noid}", 2,
+     r"line 2: field `point_id`: empty", ()),
     ("localize: --tol-px -1", "rpc localize {rpc} --col-px 1 --row-px 1 --h-m 1 --tol-px -1", 2,
      r"--tol-px: must be > 0", ()),
     ("localize: --out over an existing input", "rpc localize {rpc} --csv {ground} --out {rpc}", 2,

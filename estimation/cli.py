@@ -186,7 +186,7 @@ def _out(args):
 
 def _check_out(args, *inputs, suffixes=(".csv",)):
     if args.out:
-        output_file(args.out, inputs=[x for x in inputs if x], suffixes=suffixes)
+        output_file(args.out, inputs=[x for x in inputs if x], suffixes=suffixes, overwrite=args.overwrite)
 
 
 def _cmd_project(args) -> int:
@@ -235,7 +235,7 @@ def _cmd_localize(args) -> int:
 def _cmd_convert(args) -> int:
     from factors import to_gdal_metadata, write_rpb, write_rpc_txt
 
-    output_file(args.out, inputs=[args.file], suffixes=_RPC_SUFFIXES[args.to], option="OUT")
+    output_file(args.out, inputs=[args.file], suffixes=_RPC_SUFFIXES[args.to], option="OUT", overwrite=args.overwrite)
     m = _load(args.file)
     with atomic_path(args.out) as tmp:
         if args.to == "txt":
@@ -1062,7 +1062,8 @@ def _cmd_fit_rpc(args) -> int:
     from estimation.degeneracy import RankDeficiencyError
     from estimation.fitting import fit_rpc
 
-    output_file(args.out, inputs=[args.file], suffixes=(".rpb", ".json", ".txt"), option="OUT")
+    output_file(args.out, inputs=[args.file], suffixes=(".rpb", ".json", ".txt"), option="OUT",
+                overwrite=args.overwrite)
     m = _load(args.file)
     try:
         r = fit_rpc(m, order=args.order, same_denominator=args.same_denominator, n_layers=args.layers,
@@ -1430,6 +1431,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--lat-deg", dest="lat_deg", type=float, nargs="+", help="latitudes, degrees")
     a.add_argument("--h-m", dest="h_m", type=float, nargs="+", help="heights, metres above the WGS84 ellipsoid")
     a.add_argument("--out", help="output CSV (default: standard output)")
+    a.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     a.set_defaults(func=_cmd_project)
 
     a = rs.add_parser("localize", help="image to ground at given heights; CSV columns col_px,row_px,h_m in")
@@ -1440,11 +1442,13 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--h-m", dest="h_m", type=float, nargs="+", help="heights, metres above the WGS84 ellipsoid")
     a.add_argument("--tol-px", type=_positive(float), default=1e-8, help="tolerance, pixels > 0 (default 1e-8)")
     a.add_argument("--out", help="output CSV (default: standard output)")
+    a.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     a.set_defaults(func=_cmd_localize)
 
     a = rs.add_parser("convert", help="write an RPC in another format")
     a.add_argument("file")
     a.add_argument("out")
+    a.add_argument("--overwrite", action="store_true", help="replace an existing OUT file")
     a.add_argument("--to", choices=("txt", "rpb", "gdal-json"), required=True,
                    help="_rpc.txt, DigitalGlobe .RPB, or a JSON of GDAL RPC metadata strings")
     a.set_defaults(func=_cmd_convert)
@@ -1470,6 +1474,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--min-angle-deg", type=float, default=1.0,
                    help="refuse points whose rays meet at less than this, degrees (default 1)")
     a.add_argument("--out", help="output .csv or .geojson (default: CSV on standard output)")
+    a.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     a.add_argument("--output-datum", default="ellipsoid", metavar="{ellipsoid,egm96}",
                    help="ellipsoid (default): heights h_m above the WGS84 ellipsoid only; egm96: also a column "
                         "(GeoJSON: property) H_egm96_m, the height above the EGM96 geoid (GeoJSON geometry stays "
@@ -1556,6 +1561,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "error (pixels) and writes the model (.RPB, .json = GDAL metadata, else _rpc.txt).")
     a.add_argument("file", help="input RPC (any supported format)")
     a.add_argument("out", help="output file")
+    a.add_argument("--overwrite", action="store_true", help="replace an existing OUT file")
     a.add_argument("--order", type=int, choices=(1, 2, 3), default=3)
     a.add_argument("--same-denominator", action="store_true", help="common denominator (order 1: the DLT)")
     a.add_argument("--layers", type=_at_least(1), default=5, help="elevation layers (default 5)")

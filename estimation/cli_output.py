@@ -111,7 +111,7 @@ def same_file(a, b) -> bool:
     return pa.resolve() == pb.resolve()
 
 
-def output_file(path, *, inputs=(), suffixes=None, option: str = "--out") -> Path:
+def output_file(path, *, inputs=(), suffixes=None, option: str = "--out", overwrite: bool = True) -> Path:
     """Check an output file name before any work is done.
 
     Parameters
@@ -123,11 +123,14 @@ def output_file(path, *, inputs=(), suffixes=None, option: str = "--out") -> Pat
         Extensions (lower case, with the dot) the command writes; another is refused.
     option : str
         How the user gave ``path`` (named in the messages).
+    overwrite : bool
+        Whether an existing file may be replaced (never an input).
 
     Raises
     ------
     CLIError
-        A folder, a missing folder, an input, or an extension the command cannot write.
+        A folder, a missing folder, an input, an existing file without ``overwrite``, or an
+        extension the command cannot write.
     """
     p = Path(path)
     if p.is_dir():
@@ -137,6 +140,8 @@ def output_file(path, *, inputs=(), suffixes=None, option: str = "--out") -> Pat
     for src in inputs:
         if same_file(p, src):
             raise CLIError(f"{option} {path}: is the input {src}; refusing to write over an input")
+    if p.exists() and not overwrite:
+        raise CLIError(f"{option} {path}: the file exists; give --overwrite to replace it, or another name")
     if suffixes is not None:
         allowed = tuple(suffixes)
         if p.suffix.lower() not in allowed:

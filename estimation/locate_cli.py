@@ -127,7 +127,8 @@ def cmd_locate(args) -> int:
     if not (args.sigma_px > 0 and np.isfinite(args.sigma_px)):
         raise CLIError(f"--sigma-px must be a positive number of pixels, got {args.sigma_px}")
     if args.out:
-        output_file(args.out, inputs=[args.model, args.dem, args.csv], suffixes=(".csv", ".geojson", ".json"))
+        output_file(args.out, inputs=[args.model, args.dem, args.csv], suffixes=(".csv", ".geojson", ".json"),
+                    overwrite=args.overwrite)
     model = _load(args.model)
     ids, col, row, sig = read_pixels(args.csv)
     try:
@@ -189,6 +190,7 @@ def add_locate_parser(subparsers):
     a.add_argument("--dem", required=True, help="DEM raster (GeoTIFF), heights in metres")
     a.add_argument("--csv", required=True, help="measurements CSV (see above)")
     a.add_argument("--out", help="output .csv or .geojson (default: CSV on standard output)")
+    a.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     a.add_argument("--dem-datum", choices=("ellipsoid", "egm96"), default=None,
                    help="vertical datum of the DEM's heights (default: the file's vertical CRS if it declares "
                         "one, else the WGS84 ellipsoid); egm96 heights are converted with the EGM96 geoid")

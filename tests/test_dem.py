@@ -622,8 +622,10 @@ def test_cli_locate_end_to_end(tmp_path, rpc, rpc_sensor, capsys):
     assert f0["properties"]["H_egm96_m"] < ref.h_m[0]  # the geoid is ~49 m above the ellipsoid here
     assert fc["features"][-1]["geometry"] is None and fc["features"][-1]["properties"]["lon_deg"] is None
     # usage errors are one-line CLIErrors
-    with pytest.raises(CLIError, match="--dem-sigma-m"):
+    with pytest.raises(CLIError, match="the file exists; give --overwrite"):
         _run_cli(["locate", model, "--dem", dem_path, "--csv", str(meas), "--out", str(out_csv)])
+    with pytest.raises(CLIError, match="--dem-sigma-m"):
+        _run_cli(["locate", model, "--dem", dem_path, "--csv", str(meas), "--out", str(out_csv), "--overwrite"])
     bad = tmp_path / "bad.csv"
     bad.write_text("point_id,col_px\nA,1\n")
     with pytest.raises(CLIError, match="missing column"):

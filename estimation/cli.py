@@ -49,6 +49,8 @@ from .cli_output import (
     json_text,
     output_file,
     staged_folder,
+    sigma_px_ok,
+    SIGMA_PX_RANGE,
     StrictDictReader,
     text_stream,
     unique_names,
@@ -137,9 +139,12 @@ def _cmd_check(args) -> int:
     col = m.samp_off + m.samp_scale * cn.ravel()
     row = m.line_off + m.line_scale * rn.ravel()
     h = m.height_off + m.height_scale * hn.ravel()
-    r = m.localize(col, row, h, tol_px=args.tol_px, full_output=True)
-    ok = r.converged
-    c2, r2 = m.project(r.lon_deg[ok], r.lat_deg[ok], h[ok])
+    try:
+        r = m.localize(col, row, h, tol_px=args.tol_px, full_output=True)
+        ok = r.converged
+        c2, r2 = m.project(r.lon_deg[ok], r.lat_deg[ok], h[ok])
+    except ValueError as exc:  # e.g. a denominator that vanishes inside the model's own box
+        raise CLIError(f"{args.file}: {exc}") from None
     err = np.maximum(np.abs(c2 - col[ok]), np.abs(r2 - row[ok]))
     print(f"{args.file}: localise {col.size} image points ({n} x {n} grid over the image box, "
           f"{args.layers} height layers {h.min():.1f} .. {h.max():.1f} m), then project back")
@@ -284,7 +289,7 @@ def _read_measurements(path: str, n_images: int):
                     x = float(rec[name])
                 except (TypeError, ValueError):
                     raise CLIError(f"{path}: line {ln}: field `{name}`: not a number: {rec[name]!r}") from None
-                if not np.isfinite(x) or (name == "sigma_px" and x <= 0):
+                if not np.isfinite(x) or (name == "sigma_px" and not sigma_px_ok(x)):
                     raise CLIError(f"{path}: line {ln}: field `{name}`: must be finite{' and > 0' if name == 'sigma_px' else ''}: {rec[name]!r}")
                 vals.append(x)
             pid = _point_id(path, reader.line_num, rec, "point_id")
@@ -330,7 +335,7 @@ def _read_wide_measurements(path, reader, n_images):
                 sg = float(rec["sigma_px"])
             except (TypeError, ValueError):
                 sg = float("nan")
-            if not (np.isfinite(sg) and sg > 0):
+            if not sigma_px_ok(sg):
                 raise CLIError(f"{path}: line {ln}: field `sigma_px`: must be finite and > 0: {rec['sigma_px']!r}")
         ids.append(pid)
         cols.append(c)
@@ -479,8 +484,9 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
             v = float(value)
         except (TypeError, ValueError):
             v = float("nan")
-        if not (np.isfinite(v) and v > 0):
-            raise CLIError(f"{where}: `sigma_px` must be a positive number of pixels, got {value!r}")
+        if not sigma_px_ok(v):
+            raise CLIError(f"{where}: `sigma_px` must be a number of pixels in {SIGMA_PX_RANGE[0]:g}..."
+                           f"{SIGMA_PX_RANGE[1]:g}, got {value!r}")
         return v
 
     if p.suffix.lower() in (".geojson", ".json"):
@@ -1360,8 +1366,8 @@ def _version() -> str:
         return "(not installed)"
 
 
-def _positive(kind):
-    """An argparse type: a number of ``kind`` (int or float) > 0."""
+def _positive(kind, most=None):
+    """An argparse type: a number of ``kind`` (int or float) > 0 (and <= ``most``)."""
     def parse(text):
         try:
             x = kind(text)
@@ -1369,13 +1375,15 @@ def _positive(kind):
             raise argparse.ArgumentTypeError(f"not {'an integer' if kind is int else 'a number'}: {text!r}") from None
         if not (x > 0 and np.isfinite(x)):
             raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
+        if most is not None and x > most:
+            raise argparse.ArgumentTypeError(f"must be <= {most:g}, got {text!r}")
         return x
     parse.__name__ = f"positive {kind.__name__}"
     return parse
 
 
-def _at_least(n):
-    """An argparse type: an integer >= n."""
+def _at_least(n, most=None):
+    """An argparse type: an integer >= n (and <= ``most``: grids beyond it would not fit in memory)."""
     def parse(text):
         try:
             x = int(text)
@@ -1383,9 +1391,34 @@ def _at_least(n):
             raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
         if x < n:
             raise argparse.ArgumentTypeError(f"must be >= {n}, got {text!r}")
+        if most is not None and x > most:
+            raise argparse.ArgumentTypeError(f"must be <= {most}, got {text!r}")
         return x
     parse.__name__ = f"integer >= {n}"
     return parse
+
+
+def _sigma_px(text):
+    """An argparse type: a measurement sigma in pixels, in `SIGMA_PX_RANGE`."""
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not sigma_px_ok(x):
+        raise argparse.ArgumentTypeError(f"must be a number of pixels in {SIGMA_PX_RANGE[0]:g}..{SIGMA_PX_RANGE[1]:g}, "
+                                         f"got {text!r}")
+    return x
+
+
+def _angle_deg(text):
+    """An argparse type: an angle in [0, 90) degrees."""
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0.0 <= x < 90.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 90) degrees, got {text!r}")
+    return x
 
 
 def _probability(text):
@@ -1418,8 +1451,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     a = rs.add_parser("check", help="localise a grid of image points and project them back")
     a.add_argument("file")
-    a.add_argument("--grid", type=_at_least(2), default=21, help="points per image axis, >= 2 (default 21)")
-    a.add_argument("--layers", type=_at_least(1), default=5, help="height layers over the model's range (default 5)")
+    a.add_argument("--grid", type=_at_least(2, 1000), default=21, help="points per image axis, 2..1000 (default 21)")
+    a.add_argument("--layers", type=_at_least(1, 100), default=5,
+                   help="height layers over the model's range, 1..100 (default 5)")
     a.add_argument("--tol-px", type=_positive(float), default=1e-8, help="localisation tolerance, pixels > 0 "
                    "(default 1e-8)")
     a.set_defaults(func=_cmd_check)
@@ -1466,12 +1500,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     a.add_argument("--rpc", action="append", required=True, help="RPC file of an image; repeat, in image order")
     a.add_argument("--csv", required=True, help="measurements CSV (see above)")
-    a.add_argument("--sigma-px", type=_positive(float), default=1.0,
+    a.add_argument("--sigma-px", type=_sigma_px, default=1.0,
                    help="pixel sigma when the CSV has no sigma_px (default 1)")
     a.add_argument("--alpha", type=_probability, default=0.001,
                    help="significance of the per-point chi-square test of the residuals (default 0.001): points "
                         "that fail it are flagged (column flag) and the exit status is 1")
-    a.add_argument("--min-angle-deg", type=float, default=1.0,
+    a.add_argument("--min-angle-deg", type=_angle_deg, default=1.0,
                    help="refuse points whose rays meet at less than this, degrees (default 1)")
     a.add_argument("--out", help="output .csv or .geojson (default: CSV on standard output)")
     a.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
@@ -1511,7 +1545,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "its units instead of lon_deg, lat_deg (default: WGS84 degrees)")
     a.add_argument("--no-priors", action="store_true",
                    help="no a-priori sigmas on the corrections (then each image needs enough GCPs)")
-    a.add_argument("--sigma-px", type=float, default=None,
+    a.add_argument("--sigma-px", type=_sigma_px, default=None,
                    help="image measurement sigma, pixels, where the GCP file has no `sigma_px` (default 1, "
                         "with a warning)")
     a.add_argument("--overwrite", action="store_true", help="write into a non-empty --out folder")
@@ -1546,7 +1580,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also write an RPC (_rpc.txt, fitted to the adjusted model, Tao and Hu) for every rigorous "
                         "image, for GDAL users")
     a.add_argument("--overwrite", action="store_true", help="write into a non-empty --out folder")
-    a.add_argument("--sigma-px", type=_positive(float), default=None,
+    a.add_argument("--sigma-px", type=_sigma_px, default=None,
                    help="image measurement sigma, pixels, of the observations without `sigma_px` (default 1, with "
                         "a warning)")
     a.add_argument("--variance-components", default="off", choices=("off", "test", "always"),
@@ -1564,8 +1598,9 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--overwrite", action="store_true", help="replace an existing OUT file")
     a.add_argument("--order", type=int, choices=(1, 2, 3), default=3)
     a.add_argument("--same-denominator", action="store_true", help="common denominator (order 1: the DLT)")
-    a.add_argument("--layers", type=_at_least(1), default=5, help="elevation layers (default 5)")
-    a.add_argument("--grid", type=_at_least(2), default=10, help="grid points per image axis per layer (default 10)")
+    a.add_argument("--layers", type=_at_least(1, 100), default=5, help="elevation layers, 1..100 (default 5)")
+    a.add_argument("--grid", type=_at_least(2, 300), default=10,
+                   help="grid points per image axis per layer, 2..300 (default 10)")
     a.add_argument("--method", choices=("direct", "iterative"), default="direct")
     a.add_argument("--regularization", type=_regularization, default=None,
                    help="none (default), gcv, lcurve, or a Tikhonov weight")
@@ -1597,7 +1632,10 @@ def main(argv: list[str] | None = None) -> int:
     or id); 141 the reader of standard output went away (``| head``). Tracebacks
     only with ``--debug``.
     """
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # usage errors (2), --help and --version (0): argparse has printed them
+        return int(exc.code or 0)
     try:
         return args.func(args)
     except CLIError as exc:

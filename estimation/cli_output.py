@@ -32,7 +32,9 @@ import shutil
 import tempfile
 from pathlib import Path
 
-__all__ = ["StrictDictReader", "CLIError", "CommandFailed", "atomic_file", "atomic_path", "json_text", "output_file", "same_file",
+import numpy as np
+
+__all__ = ["SIGMA_PX_RANGE", "sigma_px_ok", "StrictDictReader", "CLIError", "CommandFailed", "atomic_file", "atomic_path", "json_text", "output_file", "same_file",
            "staged_folder", "text_stream", "unique_names"]
 
 
@@ -42,6 +44,14 @@ class CLIError(Exception):
 
 class CommandFailed(Exception):
     """The computation failed on valid input (one line, exit status 1); nothing is written."""
+
+
+SIGMA_PX_RANGE = (1e-6, 1e6)  # a measurement sigma outside this (pixels) is a typo, not a sigma
+
+
+def sigma_px_ok(x) -> bool:
+    """Whether ``x`` is a usable measurement sigma, pixels (finite, in `SIGMA_PX_RANGE`)."""
+    return bool(np.isfinite(x) and SIGMA_PX_RANGE[0] <= x <= SIGMA_PX_RANGE[1])
 
 
 def text_stream(path) -> io.StringIO:

@@ -30,7 +30,7 @@ import sys
 import numpy as np
 
 from .cli import _load
-from .cli_output import CLIError, StrictDictReader, atomic_file, output_file, text_stream
+from .cli_output import CLIError, StrictDictReader, atomic_file, output_file, sigma_px_ok, text_stream
 
 __all__ = ["add_locate_parser", "cmd_locate", "read_pixels", "write_points"]
 
@@ -69,7 +69,7 @@ def read_pixels(path: str):
                     x = float(rec[name])
                 except (TypeError, ValueError):
                     raise CLIError(f"{path}: line {ln}: field `{name}`: not a number: {rec[name]!r}") from None
-                if not np.isfinite(x) or (name == "sigma_px" and x <= 0):
+                if not np.isfinite(x) or (name == "sigma_px" and not sigma_px_ok(x)):
                     raise CLIError(f"{path}: line {ln}: field `{name}`: must be finite"
                                    f"{' and > 0' if name == 'sigma_px' else ''}: {rec[name]!r}")
                 row.append(x)
@@ -124,7 +124,7 @@ def cmd_locate(args) -> int:
 
     if args.dem_sigma_m is not None and not (args.dem_sigma_m >= 0 and np.isfinite(args.dem_sigma_m)):
         raise CLIError(f"--dem-sigma-m must be a non-negative number of metres, got {args.dem_sigma_m}")
-    if not (args.sigma_px > 0 and np.isfinite(args.sigma_px)):
+    if not sigma_px_ok(args.sigma_px):
         raise CLIError(f"--sigma-px must be a positive number of pixels, got {args.sigma_px}")
     if args.out:
         output_file(args.out, inputs=[args.model, args.dem, args.csv], suffixes=(".csv", ".geojson", ".json"),

@@ -465,6 +465,14 @@ class RPCModel:
             object.__setattr__(self, name, _finite_scalar(name, getattr(self, name), nonzero=True))
         for name in COEFFICIENT_BLOCKS:
             object.__setattr__(self, name, _as_coeffs(name, getattr(self, name)))
+        if not -90.0 <= self.lat_off <= 90.0:
+            raise ValueError(f"`lat_off` must be a latitude in [-90, 90] degrees, got {self.lat_off}")
+        if not -180.0 <= self.long_off <= 360.0:
+            raise ValueError(f"`long_off` must be a longitude in [-180, 360] degrees, got {self.long_off}")
+        for name in ("line_den_coeff", "samp_den_coeff"):
+            if not np.any(getattr(self, name) != 0.0):
+                raise ValueError(f"`{name}` is all zero: the RPC has no denominator (a DLT or polynomial model has "
+                                 "a constant 1)")
         for name in ("err_bias", "err_rand"):
             v = getattr(self, name)
             if v is not None:

@@ -217,7 +217,7 @@ def test_refine_reads_sigma_px_per_point(tmp_path):
     np.testing.assert_allclose(obs.sigma_px, [0.25, 0.7])
     assert source == "file"
     f.write_text("id,lon_deg,lat_deg,h_m,sigma_px,col_px,row_px\na,1,2,3,zero,10,20\n")
-    with pytest.raises(CLIError, match="line 2: `sigma_px` must be a positive number"):
+    with pytest.raises(CLIError, match="line 2: `sigma_px` must be a number of pixels"):
         read_gcps(str(f), 1)
 
 

@@ -41,6 +41,12 @@ def files(tmp_path_factory):
         shutil.copy(QB, d / name / "qb_rpc.json")
     f["garbage"] = d / "garbage_RPC.txt"
     f["garbage"].write_text("LINE_OFF: twelve\nthis is not an RPC\n")
+    text = (PLEIADES.parent / "gdal_ikonos_hobart_rpc.txt").read_text()
+    f["lat95"] = d / "lat95_rpc.txt"
+    f["lat95"].write_text("\n".join("LAT_OFF: 95.0" if ln.startswith("LAT_OFF") else ln for ln in text.splitlines()))
+    f["zden"] = d / "zden_rpc.txt"
+    f["zden"].write_text("\n".join(ln.split(":")[0] + ": 0" if ln.startswith("LINE_DEN_COEFF") else ln
+                                   for ln in text.splitlines()))
     f["ground"] = d / "ground.csv"
     f["ground"].write_text("lon_deg,lat_deg,h_m\n5.5,43.25,100\n5.52,43.27,120\n")
     f["bom"] = d / "bom.csv"
@@ -165,6 +171,13 @@ CASES = [
     # name, argv, exit status, message pattern, paths that must not exist afterwards
     ("info: missing file", "rpc info {dir}/nope_RPC.txt", 2, r"nope_RPC\.txt: cannot read", ()),
     ("info: not an RPC", "rpc info {garbage}", 2, r"garbage_RPC\.txt", ()),
+    ("info: LAT_OFF 95", "rpc info {lat95}", 2, r"lat95_rpc\.txt: .*`lat_off` must be a latitude", ()),
+    ("check: denominators all zero", "rpc check {zden}", 2, r"zden_rpc\.txt: .*`line_den_coeff` is all zero", ()),
+    ("check: --grid 100000", "rpc check {rpc} --grid 100000", 2, r"--grid: must be <= 1000", ()),
+    ("intersect: --sigma-px 1e300", "intersect --rpc {rpc} --rpc {rpc} --csv {meas} --sigma-px 1e300", 2,
+     r"--sigma-px: must be a number of pixels in", ()),
+    ("intersect: --min-angle-deg 400", "intersect --rpc {rpc} --rpc {rpc} --csv {meas} --min-angle-deg 400", 2,
+     r"--min-angle-deg: must be in \[0, 90\)", ()),
     ("check: --grid 0", "rpc check {rpc} --grid 0", 2, r"--grid: must be >= 2", ()),
     ("check: --tol-px 0", "rpc check {rpc} --tol-px 0", 2, r"--tol-px: must be > 0", ()),
     ("check: --layers -1", "rpc check {rpc} --layers -1", 2, r"--layers: must be >= 1", ()),
@@ -216,7 +229,7 @@ CASES = [
     ("intersect: sigma_px 0", "intersect --rpc {rpc} --rpc {rpc} --csv {meas_sigma}", 2,
      r"line 2: field `sigma_px`", ()),
     ("intersect: --sigma-px 0", "intersect --rpc {rpc} --rpc {rpc} --csv {meas} --sigma-px 0", 2,
-     r"--sigma-px: must be > 0", ()),
+     r"--sigma-px: must be a number of pixels in", ()),
     ("intersect: --out extension", "intersect --rpc {rpc} --rpc {rpc} --csv {meas} --out {dir}/p.shp", 2,
      r"extension '\.shp'", ("{dir}/p.shp",)),
     ("refine: non-empty --out", "refine {qb} --gcps {gcps} --out {full}", 2, r"full_out: folder is not empty.*"
@@ -346,9 +359,7 @@ def test_staged_folder_never_replaces_an_input(tmp_path):
 
 
 def test_version_and_debug(capsys):
-    with pytest.raises(SystemExit) as exc:
-        main(["--version"])
-    assert exc.value.code == 0
+    assert main(["--version"]) == 0
     out = capsys.readouterr().out
     assert re.fullmatch(r"sensorgraph \S+\n", out), out
 

@@ -189,6 +189,12 @@ def _out(args):
         yield f
 
 
+def _about(path, exc) -> str:
+    """``exc``'s message prefixed by the file it is about, unless it already names it first."""
+    msg = str(exc)
+    return msg if msg.startswith((str(path), Path(path).name)) else f"{path}: {msg}"
+
+
 def _check_out(args, *inputs, suffixes=(".csv",)):
     if args.out:
         output_file(args.out, inputs=[x for x in inputs if x], suffixes=suffixes, overwrite=args.overwrite)
@@ -1109,7 +1115,7 @@ def _cmd_triangulate(args) -> int:
     try:
         block = read_block(args.block, default_sigma_px=args.sigma_px or 1.0)
     except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise CLIError(f"{args.block}: {exc}") from exc
+        raise CLIError(_about(args.block, exc)) from exc
     final = Path(args.out)
     inputs = [args.block, *(im.source for im in block.images if im.source)]
     say = _progress(args)

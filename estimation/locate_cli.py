@@ -29,7 +29,7 @@ import sys
 
 import numpy as np
 
-from .cli import _load
+from .cli import _about, _load
 from .cli_output import CLIError, StrictDictReader, atomic_file, output_file, sigma_px_ok, text_stream
 
 __all__ = ["add_locate_parser", "cmd_locate", "read_pixels", "write_points"]
@@ -134,7 +134,7 @@ def cmd_locate(args) -> int:
     try:
         dem = read_dem(args.dem, datum=args.dem_datum, sigma_m=args.dem_sigma_m)
     except (ValueError, RuntimeError) as exc:
-        raise CLIError(f"{args.dem}: {exc}") from exc
+        raise CLIError(_about(args.dem, exc)) from exc
     except OSError as exc:  # rasterio's RasterioIOError
         raise CLIError(f"{args.dem}: cannot read the DEM: {exc}") from exc
     if dem.sigma_m is None:

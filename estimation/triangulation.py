@@ -627,8 +627,11 @@ def read_block(path, *, default_sigma_px: float = 1.0) -> Block:
     frame = None
     if d.get("frame") is not None:
         fr = d["frame"]
-        frame = LocalFrame(*(_finite_float(_need(fr, k, f"{where}: `frame`"), f"{where}: `frame.{k}`")
-                             for k in ("lon_deg", "lat_deg", "h_m")))
+        try:
+            frame = LocalFrame(*(_finite_float(_need(fr, k, f"{where}: `frame`"), f"{where}: `frame.{k}`")
+                                 for k in ("lon_deg", "lat_deg", "h_m")))
+        except ValueError as exc:
+            raise ValueError(f"{where}: `frame`: {exc}" if not str(exc).startswith(where) else str(exc)) from None
     images, image_entry = [], {}
     for n, e in enumerate(_need(d, "images", where)):
         w = f"{where}: images[{n}]"
@@ -647,7 +650,12 @@ def read_block(path, *, default_sigma_px: float = 1.0) -> Block:
         for opt in ("form", "free"):
             if opt in e and opt not in getattr(cls, "OPTIONS", ()):
                 raise ValueError(f"{w}: a {sensor} image takes no `{opt}`")
-        model, cam_frame = cls.read_support(mp)
+        if not mp.is_file():
+            raise ValueError(f"{w}: `model` {src!r}: no such file ({mp})")
+        try:
+            model, cam_frame = cls.read_support(mp)
+        except ValueError as exc:
+            raise ValueError(f"{w}: `model` {src!r}: {exc}") from None
         if cam_frame is not None:
             if frame is None:
                 frame = cam_frame
@@ -687,7 +695,12 @@ def read_block(path, *, default_sigma_px: float = 1.0) -> Block:
         if r == "tie" and "lon_deg" not in e:
             ll.append((np.nan, np.nan, np.nan))
         else:
-            ll.append(tuple(_finite_float(_need(e, k, w), f"{w}: `{k}`") for k in ("lon_deg", "lat_deg", "h_m")))
+            lon, lat, h = (_finite_float(_need(e, k, w), f"{w}: `{k}`") for k in ("lon_deg", "lat_deg", "h_m"))
+            if not (-180.0 <= lon <= 360.0 and -90.0 <= lat <= 90.0 and -12_000.0 <= h <= 12_000.0):
+                raise ValueError(f"{w}: point {ids[-1]!r}: lon_deg {lon:g}, lat_deg {lat:g}, h_m {h:g} is not a place "
+                                 "on the Earth's surface (longitude -180..360, latitude -90..90 degrees, height "
+                                 "-12..12 km)")
+            ll.append((lon, lat, h))
         egm96.append(datum_of(e, block_datum, w) == "egm96" and "lon_deg" in e)
         C = np.zeros((3, 3))
         if "cov_enu_m2" in e:
@@ -726,7 +739,7 @@ def read_block(path, *, default_sigma_px: float = 1.0) -> Block:
     rows, seen = [], {}
     for n, e in enumerate(_need(d, "observations", where)):
         w = f"{where}: observations[{n}]"
-        pt, im = _need(e, "point", w), _need(e, "image", w)
+        pt, im = str(_need(e, "point", w)), str(_need(e, "image", w))
         if pt not in pidx:
             raise ValueError(f"{w}: `point` {pt!r} is not among the points")
         if im not in iidx:

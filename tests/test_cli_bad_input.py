@@ -158,6 +158,9 @@ def files(tmp_path_factory):
     variant("block_singular", lambda b: b["points"][g].update(cov_enu_m2=[[1, 0, 0], [0, 1, 0], [0, 0, 0]]))
     variant("block_twice", lambda b: b["observations"].append(dict(b["observations"][0])))
     variant("block_dup_image", lambda b: b["images"][1].update(id=b["images"][0]["id"]))
+    variant("block_lat95", lambda b: b["points"][g].update(lat_deg=95.0))
+    variant("block_nomodel", lambda b: b["images"][2].update(model="missing_rpc.txt"))
+    variant("block_badform", lambda b: b["images"][0].update(form="twist"))
     f["block_gcp_id"] = blk["points"][g]["id"]
     f["wrong_image"] = rpcs[0]["id"]
     f["block_text"] = d / "block_text.json"
@@ -269,6 +272,12 @@ CASES = [
      (NEW,)),
     ("triangulate: duplicate image id", "triangulate {block_dup_image} --out " + NEW, 2,
      r"images\[1\]: image id .* is given twice \(also images\[0\]\)", (NEW,)),
+    ("triangulate: a GCP at latitude 95", "triangulate {block_lat95} --out " + NEW, 2,
+     r"block_lat95\.json: points\[\d+\]: point '{block_gcp_id}': .*latitude", (NEW,)),
+    ("triangulate: a missing model file", "triangulate {block_nomodel} --out " + NEW, 2,
+     r"block_nomodel\.json: images\[2\]: `model` 'missing_rpc\.txt': no such file", (NEW,)),
+    ("triangulate: the file named once", "triangulate {block_badform} --out " + NEW, 2,
+     r"error: [^:]*block_badform\.json: images\[0\]: (?!.*block_badform)", (NEW,)),
     ("triangulate: --alpha 2", "triangulate {block} --alpha 2 --out " + NEW, 2, r"--alpha: must be between 0 and 1",
      (NEW,)),
     ("triangulate: non-empty --out", "triangulate {block} --out {full}", 2, r"folder is not empty", ()),

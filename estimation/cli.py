@@ -962,6 +962,9 @@ def _refine_into(args, models, pts, obs, datums, sigma_source, stems, out, final
             "le90_m": check.le90_m, "ce90_predicted_m": check.ce90_pred_m, "le90_predicted_m": check.le90_pred_m,
         }
         t = check.tests()  # with the points' correlations where the method gives them
+        flag = _check_flag(t.joint_nees_p_value if t.joint_nees_dof else t.mean_nees_p_value, len(check.ids))
+        if flag:
+            warnings.append(flag)
         report["check_points"].update(
             mean_nees=t.mean_nees, mean_nees_band_95=list(t.mean_nees_band_95), mean_nees_p_value=t.mean_nees_p_value,
             nees_basis=t.basis, joint_nees=None if t.joint_nees_dof == 0 else t.joint_nees,
@@ -974,7 +977,7 @@ def _refine_into(args, models, pts, obs, datums, sigma_source, stems, out, final
     b, a = report.get("gcp_rms_px_before"), report.get("gcp_rms_px_after")
     where = f"report: {final / 'report.json'}, {final / 'report.html'}"
     said.out(f"GCP residuals {b:.3f} px RMS before, {a:.3f} px after; {where}" if b is not None else where)
-    return 0
+    return 1 if any(w.startswith("check points disagree") for w in warnings) else 0
 
 
 def _refine_html(report, r, check, args, out) -> dict:
@@ -1152,6 +1155,35 @@ def _progress(args):
 MIN_KEPT_FRACTION = 0.5  # an image (or the block) that keeps less of its observations is a failed adjustment
 
 
+CHECK_P_FLAG = 1e-6  # check points this unlikely under their covariances: a flagged result (exit 1)
+
+
+def _check_flag(p_value, n) -> str | None:
+    """The warning for check points that contradict their covariances, or None."""
+    if n and np.isfinite(p_value) and p_value < CHECK_P_FLAG:
+        return (f"check points disagree with their covariances (joint NEES p = {p_value:.2g} < {CHECK_P_FLAG:g}, "
+                f"{n} points): a check point's coordinates, datum or id are wrong, or the covariances are too "
+                "small; the numbers below are not confirmed by independent control")
+    return None
+
+
+def _block_result_warnings(r, block) -> list:
+    """Warnings the command line adds to a block result: check points that contradict their
+    covariances, GCPs whose every measurement was rejected (their coordinates are suspect)."""
+    out = []
+    flag = _check_flag(r.check_nees_p_value, 0 if r.check is None else len(r.check.ids))
+    if flag:
+        out.append(flag)
+    obs = block.observations
+    gone = np.isin(np.arange(obs.point.size), [x.index for x in r.rejected])
+    for i in np.flatnonzero(block.points.role == "gcp"):
+        mine = obs.point == i
+        if mine.sum() >= 2 and gone[mine].all():
+            out.append(f"GCP {block.points.ids[i]!r}: all {int(mine.sum())} of its measurements were rejected: its "
+                       "coordinates (or id) are probably wrong, not its measurements")
+    return out
+
+
 def _refuse_failed_block(r, block, args) -> None:
     """Fail (exit 1, nothing written) when the adjustment threw most of the data away: an image that
     keeps fewer than half of its observations (or fewer than 3), or a block that keeps fewer than
@@ -1194,7 +1226,7 @@ def _triangulate_into(args, block, r, out, final, said) -> int:
                for k in sorted(r.dropped)]
     params = [{"image": im.id, **{n: {"value": float(v), "sd": float(sd)}
                                    for n, v, sd in zip(im.param_names, im.values, im.sigmas)}} for im in r.images]
-    warnings = list(r.warnings)
+    warnings = list(r.warnings) + _block_result_warnings(r, block)
     if args.sigma_px is None and block_sigma_implicit(args.block):
         warnings.insert(0, "image measurement sigma not given for every observation (no `sigma_px`, no --sigma-px): "
                            "1 px assumed where missing (see the variance components)")
@@ -1252,7 +1284,7 @@ def _triangulate_into(args, block, r, out, final, said) -> int:
                 f"blunder could not be located: {', '.join(r.unlocatable_points[:10])})" if r.unlocatable_points
                 else "")
              + f"; report written to {(final / Path(paths['html']).name).resolve()}")
-    return 0
+    return 1 if any(w.startswith("check points disagree") for w in warnings) else 0
 
 
 def block_sigma_implicit(path) -> bool:

@@ -407,3 +407,24 @@ def test_a_closed_standard_output_loses_no_results(tmp_path, command):
     assert rc in (0, 141) and "Traceback" not in err, (rc, err)
     assert (out / "report.json").exists() and (out / "report.html").exists()
     json.loads((out / "report.json").read_text())
+
+
+def test_wrong_control_is_flagged(files, capsys, tmp_path):
+    """A check point 1 km off its true place: triangulate writes its report but exits 1 with a
+    warning that the check points disagree; a GCP 1 km off: the warning names it (every one of
+    its measurements rejected) instead of leaving six unexplained rejections."""
+    blk = json.loads(files["block"].read_text())
+    c = next(i for i, p in enumerate(blk["points"]) if p["role"] == "check")
+    blk["points"][c]["lat_deg"] += 0.01
+    f = files["dir"] / "block_check_off.json"
+    f.write_text(json.dumps(blk))
+    assert main(["--quiet", "triangulate", str(f), "--out", str(tmp_path / "c")]) == 1
+    err = capsys.readouterr().err
+    assert "check points disagree with their covariances" in err and (tmp_path / "c" / "report.json").exists()
+    blk = json.loads(files["block"].read_text())
+    g = next(i for i, p in enumerate(blk["points"]) if p["role"] == "gcp")
+    blk["points"][g]["lat_deg"] += 0.01
+    f.write_text(json.dumps(blk))
+    main(["--quiet", "triangulate", str(f), "--out", str(tmp_path / "g")])
+    err = capsys.readouterr().err
+    assert f"GCP {blk['points'][g]['id']!r}: all" in err and "coordinates (or id) are probably wrong" in err

@@ -1075,10 +1075,14 @@ def _cmd_study(args) -> int:
 
 def _cmd_fit_rpc(args) -> int:
     from estimation.degeneracy import RankDeficiencyError
-    from estimation.fitting import fit_rpc
+    from estimation.fitting import fit_rpc, min_control_points
 
     output_file(args.out, inputs=[args.file], suffixes=(".rpb", ".json", ".txt"), option="OUT",
                 overwrite=args.overwrite)
+    need = min_control_points(args.order, args.same_denominator)
+    if args.regularization is None and args.grid**2 * args.layers < need:
+        raise CLIError(f"--grid {args.grid} --layers {args.layers} gives {args.grid**2 * args.layers} grid points; an "
+                       f"order {args.order} fit needs at least {need} (more --grid or --layers, or --regularization)")
     m = _load(args.file)
     try:
         r = fit_rpc(m, order=args.order, same_denominator=args.same_denominator, n_layers=args.layers,
@@ -1097,7 +1101,15 @@ def _cmd_fit_rpc(args) -> int:
     print(f"order {args.order} ({'common' if args.same_denominator else 'separate'} denominators) fitted to "
           f"{args.file} on {r.n_points} grid points: check grid RMS {r.rms_check_px:.3g} px, max "
           f"{r.max_check_px:.3g} px; written to {args.out}")
+    if not r.max_check_px <= FIT_FLAG_PX:
+        print(f"sensorgraph: warning: the fitted RPC misses the model by up to {r.max_check_px:.3g} px on the check "
+              f"grid (more than {FIT_FLAG_PX:g} px): too low an order, too few grid points or too strong a "
+              "regularization for this model", file=sys.stderr)
+        return 1
     return 0
+
+
+FIT_FLAG_PX = 1.0  # a fitted RPC worse than this on its check grid is a flagged result (exit 1)
 
 
 def _regularization(text):

@@ -482,3 +482,20 @@ def test_refine_reads_the_long_layout_too(tmp_path):
     two.write_text("id,lon_deg,lat_deg,h_m,image,col_px,row_px\np,1,2,3,0,10,20\np,1,2,4,1,11,21\n")
     with pytest.raises(CLIError, match="line 3: point 'p': its coordinates.*differ from line 2"):
         read_gcps(str(two), 2)
+
+
+def test_fit_rpc_writes_a_fit_and_flags_a_bad_one(tmp_path, capsys):
+    """fit-rpc of the Pleiades cubic: the written RPC reproduces the library's fit (same check-grid
+    RMS printed); too few grid points for the order are refused; an RPC that misses its model by
+    more than 1 px (a crushing regularisation) is written but flagged with exit status 1."""
+    from estimation.fitting import fit_rpc
+
+    out = tmp_path / "f_rpc.txt"
+    assert main(["fit-rpc", RPC, str(out)]) == 0
+    lib = fit_rpc(read_rpc(RPC), order=3, n_layers=5, grid=10)
+    assert f"check grid RMS {lib.rms_check_px:.3g} px" in capsys.readouterr().out
+    assert read_rpc(out) == lib.model
+    assert main(["fit-rpc", RPC, str(tmp_path / "few_rpc.txt"), "--grid", "2", "--layers", "2"]) == 2
+    assert "needs at least 39" in capsys.readouterr().err and not (tmp_path / "few_rpc.txt").exists()
+    assert main(["fit-rpc", RPC, str(tmp_path / "reg_rpc.txt"), "--regularization", "1e30"]) == 1
+    assert "misses the model" in capsys.readouterr().err

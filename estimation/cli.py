@@ -211,7 +211,20 @@ def _cmd_project(args) -> int:
         raise CLIError(f"{args.csv or 'the points'}: {exc}") from exc
     with _out(args) as f:
         _write_columns(f, ("lon_deg", "lat_deg", "h_m", "col_px", "row_px"), (lon, lat, h, col, row), ids)
+    u = np.column_stack([(lon - m.long_off) / m.long_scale, (lat - m.lat_off) / m.lat_scale,
+                         (h - m.height_off) / m.height_scale])
+    far = np.flatnonzero(np.abs(u).max(axis=1) > DOMAIN_LIMIT)
+    if far.size:
+        where = ", ".join(str(i + (2 if args.csv else 1)) for i in far[:10])
+        print(f"sensorgraph: warning: {far.size} point(s) lie outside the RPC's ground box (more than {DOMAIN_LIMIT} "
+              f"half-widths from its centre): their pixels are an extrapolation of the polynomials, not the "
+              f"camera's; input {'lines' if args.csv else 'points'} {where}{' ...' if far.size > 10 else ''}",
+              file=sys.stderr)
+        return 1
     return 0
+
+
+DOMAIN_LIMIT = 1.5  # normalised RPC coordinates beyond this: outside the fitted domain
 
 
 def _cmd_localize(args) -> int:
@@ -363,6 +376,14 @@ def _cmd_intersect(args) -> int:
     if len(models) < 2:
         raise CLIError("give at least two --rpc files (one per image)")
     ids, col, row, sig, has_sigma = _read_measurements(args.csv, len(models))
+    for k, m in enumerate(models):  # measurements far outside their image: wrong image index or convention
+        u = np.maximum(np.abs((col[:, k] - m.samp_off) / m.samp_scale), np.abs((row[:, k] - m.line_off) / m.line_scale))
+        far = np.flatnonzero(u > DOMAIN_LIMIT)
+        if far.size:
+            i = far[0]
+            raise CLIError(f"{args.csv}: point {ids[i]!r}: its measurement in image {k} ({args.rpc[k]}), col "
+                           f"{col[i, k]:.6g}, row {row[i, k]:.6g} px, is outside that image (more than {DOMAIN_LIMIT} "
+                           f"half-widths from its centre); {far.size} measurement(s) like it")
     sigma = sig if has_sigma else args.sigma_px
     try:
         r = intersect(models, col, row, sigma_px=sigma, min_angle_deg=args.min_angle_deg, allow_failures=True)

@@ -499,3 +499,12 @@ def test_fit_rpc_writes_a_fit_and_flags_a_bad_one(tmp_path, capsys):
     assert "needs at least 39" in capsys.readouterr().err and not (tmp_path / "few_rpc.txt").exists()
     assert main(["fit-rpc", RPC, str(tmp_path / "reg_rpc.txt"), "--regularization", "1e30"]) == 1
     assert "misses the model" in capsys.readouterr().err
+
+
+def test_project_warns_of_points_outside_the_ground_box(capsys):
+    """Longitude 100 deg for a Marseille RPC: the pixels are written (the polynomial's value) but
+    flagged: a warning naming the point, exit status 1; a point inside is not flagged."""
+    assert main(["rpc", "project", RPC, "--lon-deg", "5.5", "100", "--lat-deg", "43.25", "--h-m", "100"]) == 1
+    cap = capsys.readouterr()
+    assert len(_csv(cap.out)) == 2 and "outside the RPC's ground box" in cap.err and "points 2" in cap.err
+    assert main(["rpc", "project", RPC, "--lon-deg", "5.5", "--lat-deg", "43.25", "--h-m", "100"]) == 0

@@ -76,6 +76,8 @@ def files(tmp_path_factory):
     f["meas_img"].write_text("point_id,image,col_px,row_px\np1,0,100,200\np1,7,110,190\n")
     f["meas_twice"] = d / "meas_twice.csv"
     f["meas_twice"].write_text("point_id,image,col_px,row_px\np1,0,100,200\np1,1,110,190\np1,0,101,201\n")
+    f["meas_far"] = d / "meas_far.csv"
+    f["meas_far"].write_text("point_id,image,col_px,row_px\np1,0,100,200\np1,1,1e9,190\n")
     f["meas_sigma"] = d / "meas_sigma.csv"
     f["meas_sigma"].write_text("point_id,image,col_px,row_px,sigma_px\np1,0,100,200,0\np1,1,110,190,1\n")
     # GCPs for refine: the real QuickBird points as CSV, and broken copies
@@ -227,6 +229,8 @@ CASES = [
     ("intersect: one image", "intersect --rpc {rpc} --csv {meas}", 2, r"at least two --rpc", ()),
     ("intersect: image index", "intersect --rpc {rpc} --rpc {rpc} --csv {meas_img}", 2,
      r"meas_img\.csv: line 3: field `image`: 7", ()),
+    ("intersect: a pixel of 1e9", "intersect --rpc {rpc} --rpc {rpc} --csv {meas_far}", 2,
+     r"meas_far\.csv: point 'p1': its measurement in image 1 .* is outside that image", ()),
     ("intersect: measured twice", "intersect --rpc {rpc} --rpc {rpc} --csv {meas_twice}", 2,
      r"line 4: point 'p1' is measured twice in image 0", ()),
     ("intersect: sigma_px 0", "intersect --rpc {rpc} --rpc {rpc} --csv {meas_sigma}", 2,

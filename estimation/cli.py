@@ -518,20 +518,33 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
 
     if p.suffix.lower() in (".geojson", ".json"):
         try:
-            feats = json.loads(text)["features"]
+            doc = json.loads(text)
+            feats = doc["features"]
         except (ValueError, KeyError, TypeError) as exc:
             raise CLIError(f"{path}: not a GeoJSON FeatureCollection ({exc})") from exc
+        crs_member = doc.get("crs") if isinstance(doc, dict) else None
+        if crs_member is not None and "CRS84" not in json.dumps(crs_member) and "4326" not in json.dumps(crs_member):
+            raise CLIError(f"{path}: the file declares a `crs` ({json.dumps(crs_member)[:80]}); GeoJSON coordinates "
+                           "are read as WGS84 longitude, latitude (RFC 7946): give the points in WGS84, or as a CSV "
+                           "with --crs")
         for n, f in enumerate(feats):
             where = f"{path}: feature {n}"
             try:
-                lon, lat, h = (float(x) for x in f["geometry"]["coordinates"][:3])
+                coords = f["geometry"]["coordinates"]
+                if len(coords) != 3:
+                    raise ValueError
+                lon, lat, h = (float(x) for x in coords)
             except (KeyError, TypeError, ValueError):
                 raise CLIError(f"{where}: geometry must be a Point with [lon, lat, h]") from None
             pr = f.get("properties") or {}
+            if "ji" in pr and "images" in pr:
+                raise CLIError(f"{where}: properties give both `ji` and `images`: give one")
             imgs = pr.get("images") or ({"0": pr["ji"]} if "ji" in pr else None)
             if not imgs:
                 raise CLIError(f"{where}: properties need `ji` = [col, row] or `images`")
             try:
+                if not isinstance(imgs, dict) or any(len(v) != 2 for v in imgs.values()):
+                    raise ValueError
                 obs = {int(k): (float(v[0]), float(v[1])) for k, v in imgs.items()}
             except (TypeError, ValueError, IndexError):
                 raise CLIError(f"{where}: image measurements must be [col, row] pixel pairs") from None

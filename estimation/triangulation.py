@@ -547,6 +547,24 @@ def _finite_float(v, what):
     return float(v)
 
 
+_BLOCK_KEYS = {  # the fields a block file's entries may have: any other is a typo, refused by name
+    "top": {"format", "frame", "sigma_defaults", "io_groups", "images", "points", "observations", "vertical_datum"},
+    "image": {"id", "sensor", "model", "form", "free", "prior_sigmas", "io_group"},
+    "point": {"id", "role", "lon_deg", "lat_deg", "h_m", "cov_enu_m2", "sigmas_enu_m", "vertical_datum"},
+    "observation": {"point", "image", "col_px", "row_px", "sigma_px"},
+}
+
+
+def _known_keys(e, kind, where):
+    """Refuse fields a block entry of ``kind`` does not have (a typo would be ignored silently)."""
+    if isinstance(e, dict):
+        extra = sorted(set(e) - _BLOCK_KEYS[kind])
+        if extra:
+            what = "block file" if kind == "top" else kind
+            raise ValueError(f"{where}: unknown field(s) {', '.join(map(repr, extra))}; a {what} has "
+                             f"{', '.join(sorted(_BLOCK_KEYS[kind]))}")
+
+
 def _need(d, key, where):
     if not isinstance(d, dict):
         raise ValueError(f"{where} must be a JSON object, got {type(d).__name__}")
@@ -622,6 +640,7 @@ def read_block(path, *, default_sigma_px: float = 1.0) -> Block:
         raise ValueError(f"{p}: not JSON ({exc})") from None
     where = p.name
     fmt = _need(d, "format", where)
+    _known_keys(d, "top", where)
     if fmt not in READ_FORMATS:
         raise ValueError(f"{where}: `format` must be one of {READ_FORMATS}, got {fmt!r}")
     frame = None
@@ -635,6 +654,7 @@ def read_block(path, *, default_sigma_px: float = 1.0) -> Block:
     images, image_entry = [], {}
     for n, e in enumerate(_need(d, "images", where)):
         w = f"{where}: images[{n}]"
+        _known_keys(e, "image", w)
         iid = str(_need(e, "id", w))
         if iid in image_entry:
             raise ValueError(f"{w}: image id {iid!r} is given twice (also images[{image_entry[iid]}])")
@@ -689,6 +709,7 @@ def read_block(path, *, default_sigma_px: float = 1.0) -> Block:
     ids, ll, role, cov, egm96 = [], [], [], [], []
     for n, e in enumerate(pts):
         w = f"{where}: points[{n}]"
+        _known_keys(e, "point", w)
         ids.append(str(_need(e, "id", w)))
         r = e.get("role", "tie")
         role.append(r)
@@ -739,6 +760,7 @@ def read_block(path, *, default_sigma_px: float = 1.0) -> Block:
     rows, seen = [], {}
     for n, e in enumerate(_need(d, "observations", where)):
         w = f"{where}: observations[{n}]"
+        _known_keys(e, "observation", w)
         pt, im = str(_need(e, "point", w)), str(_need(e, "image", w))
         if pt not in pidx:
             raise ValueError(f"{w}: `point` {pt!r} is not among the points")

@@ -128,6 +128,14 @@ def files(tmp_path_factory):
     f["tri_gcps"].write_text("\n".join(lines) + "\n")
     f["tri"] = " ".join(str(t) for t in tri)
     f["tri_wrong"] = " ".join(str(t) for t in (tri[2], tri[0], tri[1]))
+    gj = json.loads(QB_GCPS.read_text())
+    gj["features"][0]["properties"]["ji"] = [1.0, 2.0, 3.0]
+    f["gj_ji3"] = d / "gj_ji3.geojson"
+    f["gj_ji3"].write_text(json.dumps(gj))
+    gj = json.loads(QB_GCPS.read_text())
+    gj["crs"] = {"type": "name", "properties": {"name": "urn:ogc:def:crs:EPSG::32735"}}
+    f["gj_crs"] = d / "gj_crs.geojson"
+    f["gj_crs"].write_text(json.dumps(gj))
     f["full"] = d / "full_out"
     f["full"].mkdir()
     (f["full"] / "old.txt").write_text("an earlier result\n")
@@ -163,6 +171,7 @@ def files(tmp_path_factory):
     variant("block_lat95", lambda b: b["points"][g].update(lat_deg=95.0))
     variant("block_nomodel", lambda b: b["images"][2].update(model="missing_rpc.txt"))
     variant("block_badform", lambda b: b["images"][0].update(form="twist"))
+    variant("block_typo", lambda b: b["images"][0].update(frm="affine"))
     f["block_gcp_id"] = blk["points"][g]["id"]
     f["wrong_image"] = rpcs[0]["id"]
     f["block_text"] = d / "block_text.json"
@@ -267,6 +276,10 @@ CASES = [
      r"failed: .*do not fit the GCPs.*wrong image order.*nothing written", (NEW,)),
     ("refine: the same files in the right order (the control)", "refine {tri} --gcps {tri_gcps} --out "
      "{dir}/tri_ok", 0, None, ()),
+    ("refine: GeoJSON ji of three numbers", "refine {qb} --gcps {gj_ji3} --out " + NEW, 2,
+     r"gj_ji3\.geojson: feature 0: image measurements must be \[col, row\]", (NEW,)),
+    ("refine: GeoJSON with a projected crs member", "refine {qb} --gcps {gj_crs} --out " + NEW, 2,
+     r"declares a `crs`", (NEW,)),
     ("refine: unknown role", "refine {qb} --gcps {gcps_role} --out " + NEW, 2, r"role must be .*'control'",
      (NEW,)),
     ("triangulate: not JSON", "triangulate {block_text} --out " + NEW, 2, r"block_text\.json: not JSON", (NEW,)),
@@ -282,6 +295,8 @@ CASES = [
      r"block_nomodel\.json: images\[2\]: `model` 'missing_rpc\.txt': no such file", (NEW,)),
     ("triangulate: the file named once", "triangulate {block_badform} --out " + NEW, 2,
      r"error: [^:]*block_badform\.json: images\[0\]: (?!.*block_badform)", (NEW,)),
+    ("triangulate: a misspelt field", "triangulate {block_typo} --out " + NEW, 2,
+     r"images\[0\]: unknown field\(s\) 'frm'; an? image has .*form", (NEW,)),
     ("triangulate: --alpha 2", "triangulate {block} --alpha 2 --out " + NEW, 2, r"--alpha: must be between 0 and 1",
      (NEW,)),
     ("triangulate: non-empty --out", "triangulate {block} --out {full}", 2, r"folder is not empty", ()),

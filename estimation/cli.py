@@ -406,11 +406,11 @@ def _cmd_intersect(args) -> int:
         "cov_ee_m2": C[:, 0, 0], "cov_en_m2": C[:, 0, 1], "cov_eu_m2": C[:, 0, 2],
         "cov_nn_m2": C[:, 1, 1], "cov_nu_m2": C[:, 1, 2], "cov_uu_m2": C[:, 2, 2],
         "n_obs": r.n_obs, "angle_deg": r.angle_deg, "rms_px": rms, "status": r.status,
-        "message": [INTERSECTION_STATUS[int(k)] for k in r.status],
+        "message": [_cli_words(INTERSECTION_STATUS[int(k)]) for k in r.status],
     }
     pv = r.p_value
     flagged = pv < args.alpha
-    cols |= {"chi2": np.where(r.ok, r.chi2, np.nan), "dof": r.dof, "p_value": pv,
+    cols |= {"chi2": np.where(r.ok, r.chi2, np.nan), "dof": np.where(r.ok, r.dof, 0), "p_value": pv,
              "flag": [f"residuals fail their chi-square test (p = {p:.2g} < {args.alpha:g}): a blunder, a wrong "
                       "model or image order, or sigmas too small" if f else "" for p, f in zip(pv, flagged)]}
     out = args.out
@@ -1096,6 +1096,8 @@ STUDIES = {
 def _cmd_study(args) -> int:
     import importlib
 
+    if args.name is None:
+        raise CLIError(f"give a study name: {', '.join(sorted(STUDIES))}")
     if args.name not in STUDIES:
         raise CLIError(f"unknown study {args.name!r}; choose from {', '.join(sorted(STUDIES))}")
     try:
@@ -1441,6 +1443,18 @@ def _prior_dominated_section(r) -> dict | None:
             "columns": ["image", "posterior/prior variance", "combination (per prior sigma)"], "rows": rows}
 
 
+# library parameter names in messages -> the command-line options (or plain words) a user knows
+_CLI_WORDS = {"`n_layers`": "--layers", "`snooping_alpha`": "--alpha", "`min_angle_deg`": "--min-angle-deg",
+              "`regularization`": "--regularization", "`tol_px`": "--tol-px", "`den_tol`": "the denominator tolerance",
+              "`rank_rtol`": "the rank tolerance", " (see `domain_margin`)": ""}
+
+
+def _cli_words(msg: str) -> str:
+    for k, v in _CLI_WORDS.items():
+        msg = msg.replace(k, v)
+    return msg
+
+
 def _version() -> str:
     from importlib.metadata import PackageNotFoundError, version
 
@@ -1702,7 +1716,7 @@ def build_parser() -> argparse.ArgumentParser:
     a = sub.add_parser("study", help="run a study or benchmark by name (options after the name go to it)",
                        description="Studies: " + ", ".join(sorted(STUDIES)) + ". Pass -h after the name for its "
                        "options, e.g. `sensorgraph study refinement-methods -h`.")
-    a.add_argument("name", help="study name")
+    a.add_argument("name", nargs="?", help="study name")
     a.add_argument("study_args", nargs=argparse.REMAINDER, help="options for the study")
     a.set_defaults(func=_cmd_study)
     return p
@@ -1723,10 +1737,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.func(args)
     except CLIError as exc:
-        print(f"sensorgraph: error: {exc}", file=sys.stderr)
+        print(f"sensorgraph: error: {_cli_words(str(exc))}", file=sys.stderr)
         return EXIT_USAGE
     except CommandFailed as exc:
-        print(f"sensorgraph: failed: {exc}", file=sys.stderr)
+        print(f"sensorgraph: failed: {_cli_words(str(exc))}", file=sys.stderr)
         return EXIT_FAILED
     except BrokenPipeError:
         # stop quietly; point stdout at /dev/null so that the interpreter's final flush cannot fail again

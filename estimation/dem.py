@@ -308,7 +308,7 @@ class DEM:
         if np.isinf(H).any():
             raise ValueError("`heights_m` must be finite or NaN (nodata), got infinite values")
         if not np.isfinite(H).any():
-            raise ValueError("`heights_m` has no valid node (all nodata)")
+            raise ValueError("the DEM has no valid height (every node is nodata)")
         H.setflags(write=False)
         object.__setattr__(self, "heights_m", H)
         t = tuple(float(v) for v in tuple(self.transform)[:6])

@@ -307,6 +307,9 @@ CASES = [
     ("study: unknown", "study no-such-study", 2, r"unknown study 'no-such-study'", ()),
     ("locate: --out is the input", "locate {rpc} --dem {dir}/dem.tif --csv {meas} --out {meas}", 2,
      r"is the input .*meas\.csv", ()),
+    ("study: no name", "study", 2, r"give a study name: bench-distributed", ()),
+    ("fit-rpc: one layer (named as the option)", "fit-rpc {rpc} {dir}/one_rpc.txt --layers 1", 2,
+     r"use --layers >= 2", ("{dir}/one_rpc.txt",)),
     ("no subcommand", "", 2, r"required", ()),
 ]
 

@@ -1519,6 +1519,18 @@ def _angle_deg(text):
     return x
 
 
+def _tolerance_px(text):
+    """An argparse type: a localisation tolerance in pixels, 1e-10..1 (below 1e-10 px, double
+    precision cannot tell a converged point from one that is not on a 40,000-pixel image)."""
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 1e-10 <= x <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in 1e-10..1 pixels, got {text!r}")
+    return x
+
+
 def _probability(text):
     """An argparse type: a number strictly between 0 and 1."""
     try:
@@ -1552,8 +1564,8 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--grid", type=_at_least(2, 1000), default=21, help="points per image axis, 2..1000 (default 21)")
     a.add_argument("--layers", type=_at_least(1, 100), default=5,
                    help="height layers over the model's range, 1..100 (default 5)")
-    a.add_argument("--tol-px", type=_positive(float), default=1e-8, help="localisation tolerance, pixels > 0 "
-                   "(default 1e-8)")
+    a.add_argument("--tol-px", type=_tolerance_px, default=1e-8, help="localisation tolerance, pixels, "
+                   "1e-10..1 (default 1e-8)")
     a.set_defaults(func=_cmd_check)
 
     a = rs.add_parser("project", help="ground to image; CSV columns lon_deg,lat_deg,h_m in, col_px,row_px out")
@@ -1572,7 +1584,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--col-px", dest="col_px", type=float, nargs="+", help="columns (samples), pixels")
     a.add_argument("--row-px", dest="row_px", type=float, nargs="+", help="rows (lines), pixels")
     a.add_argument("--h-m", dest="h_m", type=float, nargs="+", help="heights, metres above the WGS84 ellipsoid")
-    a.add_argument("--tol-px", type=_positive(float), default=1e-8, help="tolerance, pixels > 0 (default 1e-8)")
+    a.add_argument("--tol-px", type=_tolerance_px, default=1e-8, help="tolerance, pixels, 1e-10..1 (default 1e-8)")
     a.add_argument("--out", help="output CSV (default: standard output)")
     a.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     a.set_defaults(func=_cmd_localize)

@@ -778,7 +778,26 @@ def read_block(path, *, default_sigma_px: float = 1.0) -> Block:
     cols = list(zip(*rows)) if rows else [[], [], [], [], []]
     obs = BlockObservations(np.array(cols[0], int), np.array(cols[1], int), np.array(cols[2], float),
                             np.array(cols[3], float), np.array(cols[4], float))
-    return Block(tuple(images), points, obs, tuple(groups), frame, d.get("sigma_defaults") or {})
+    block = Block(tuple(images), points, obs, tuple(groups), frame, d.get("sigma_defaults") or {})
+    _check_pixels_in_images(block, where)
+    return block
+
+
+def _check_pixels_in_images(block, where, margin: float = 0.5) -> None:
+    """Refuse a measurement farther outside its image than ``margin`` times the image's size: a
+    wrong image id, pixel convention or typo (it would otherwise fail the image's adjustment)."""
+    o = block.observations
+    for m, sn in enumerate(block.sensors):
+        c0, c1, r0, r1 = sn.image_box
+        w, h = c1 - c0, r1 - r0
+        sel = np.flatnonzero(o.image == m)
+        bad = sel[(o.col[sel] < c0 - margin * w) | (o.col[sel] > c1 + margin * w)
+                  | (o.row[sel] < r0 - margin * h) | (o.row[sel] > r1 + margin * h)]
+        if bad.size:
+            k = int(bad[0])
+            raise ValueError(f"{where}: observations[{k}]: point {block.points.ids[o.point[k]]!r} in image "
+                             f"{block.images[m].id!r}: col {o.col[k]:.6g}, row {o.row[k]:.6g} px is outside the image "
+                             f"(col {c0:g}..{c1:g}, row {r0:g}..{r1:g}); {bad.size} measurement(s) like it")
 
 
 def write_block(block: Block, path) -> list[Path]:

@@ -172,6 +172,7 @@ def files(tmp_path_factory):
     variant("block_nomodel", lambda b: b["images"][2].update(model="missing_rpc.txt"))
     variant("block_badform", lambda b: b["images"][0].update(form="twist"))
     variant("block_typo", lambda b: b["images"][0].update(frm="affine"))
+    variant("block_far_pixel", lambda b: b["observations"][3].update(col_px=1e9))
     f["block_gcp_id"] = blk["points"][g]["id"]
     f["wrong_image"] = rpcs[0]["id"]
     f["block_text"] = d / "block_text.json"
@@ -193,7 +194,7 @@ CASES = [
     ("intersect: --min-angle-deg 400", "intersect --rpc {rpc} --rpc {rpc} --csv {meas} --min-angle-deg 400", 2,
      r"--min-angle-deg: must be in \[0, 90\)", ()),
     ("check: --grid 0", "rpc check {rpc} --grid 0", 2, r"--grid: must be >= 2", ()),
-    ("check: --tol-px 0", "rpc check {rpc} --tol-px 0", 2, r"--tol-px: must be > 0", ()),
+    ("check: --tol-px 0", "rpc check {rpc} --tol-px 0", 2, r"--tol-px: must be in 1e-10..1 pixels", ()),
     ("check: --layers -1", "rpc check {rpc} --layers -1", 2, r"--layers: must be >= 1", ()),
     ("project: words for numbers", "rpc project {rpc} --lon-deg a b c --lat-deg 1 --h-m 1", 2, r"--lon-deg", ()),
     ("project: unequal lists", "rpc project {rpc} --lon-deg 5.5 5.51 5.52 --lat-deg 43.2 43.21 --h-m 100", 2,
@@ -221,7 +222,7 @@ CASES = [
     ("intersect: empty point id", "intersect --rpc {rpc} --rpc {rpc} --csv {meas_noid}", 2,
      r"line 2: field `point_id`: empty", ()),
     ("localize: --tol-px -1", "rpc localize {rpc} --col-px 1 --row-px 1 --h-m 1 --tol-px -1", 2,
-     r"--tol-px: must be > 0", ()),
+     r"--tol-px: must be in 1e-10..1 pixels", ()),
     ("localize: --out over an existing input", "rpc localize {rpc} --csv {ground} --out {rpc}", 2,
      r"is the input", ()),
     ("convert: OUT exists (another image's RPC)", "rpc convert {rpc} {qb} --to gdal-json", 2,
@@ -295,6 +296,8 @@ CASES = [
      r"block_nomodel\.json: images\[2\]: `model` 'missing_rpc\.txt': no such file", (NEW,)),
     ("triangulate: the file named once", "triangulate {block_badform} --out " + NEW, 2,
      r"error: [^:]*block_badform\.json: images\[0\]: (?!.*block_badform)", (NEW,)),
+    ("triangulate: a pixel of 1e9", "triangulate {block_far_pixel} --out " + NEW, 2,
+     r"observations\[3\]: point .* in image .*: col 1e\+09, .* is outside the image", (NEW,)),
     ("triangulate: a misspelt field", "triangulate {block_typo} --out " + NEW, 2,
      r"images\[0\]: unknown field\(s\) 'frm'; an? image has .*form", (NEW,)),
     ("triangulate: --alpha 2", "triangulate {block} --alpha 2 --out " + NEW, 2, r"--alpha: must be between 0 and 1",

@@ -553,7 +553,7 @@ def test_intersect_output_datum(tmp_path, capsys):
     assert f0["geometry"]["coordinates"][2] == pytest.approx(h[0], abs=1e-9)  # RFC 7946: ellipsoidal
     assert f0["properties"]["H_egm96_m"] == pytest.approx(H[0], abs=1e-9)
     # the default adds no column
-    assert main([*args, "--out", str(out)]) == 0
+    assert main([*args, "--out", str(out), "--overwrite"]) == 0
     assert "H_egm96_m" not in out.read_text().splitlines()[0]
     capsys.readouterr()
     assert main([*args, "--output-datum", "msl"]) == 2

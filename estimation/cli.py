@@ -1310,20 +1310,31 @@ def _triangulate_into(args, block, r, out, final, said) -> int:
     )
     paths = write_report(rep, out)
     unloc, unver = set(r.unlocatable_points), set(r.unverifiable_points)
+    C = r.points_cov_enu_m2
+    sig = np.sqrt(np.diagonal(C, axis1=-2, axis2=-1))
+    rel = r.points_reliability if r.points_reliability is not None else np.full(len(r.point_ids), np.nan)
+    terms = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+    cov_names = ["cov_ee_m2", "cov_en_m2", "cov_eu_m2", "cov_nn_m2", "cov_nu_m2", "cov_uu_m2"]
+    flags = ["unlocatable blunder: rejected" if pid in unloc else "unverifiable" if pid in unver
+             else "not estimated" if not np.isfinite(r.points_lon_lat_h[i]).all() else ""
+             for i, pid in enumerate(r.point_ids)]
     with open(out / "points.csv", "w", newline="") as f:
         w = csv.writer(f, lineterminator="\n")
-        w.writerow(["id", "role", "lon_deg", "lat_deg", "h_m", "sigma_e_m", "sigma_n_m", "sigma_u_m", "cov_ee_m2",
-                    "cov_en_m2", "cov_eu_m2", "cov_nn_m2", "cov_nu_m2", "cov_uu_m2", "reliability_nees", "flag"])
-        C = r.points_cov_enu_m2
-        sig = np.sqrt(np.diagonal(C, axis1=-2, axis2=-1))
-        rel = r.points_reliability if r.points_reliability is not None else np.full(len(r.point_ids), np.nan)
+        w.writerow(["id", "role", "lon_deg", "lat_deg", "h_m", "sigma_e_m", "sigma_n_m", "sigma_u_m", *cov_names,
+                    "reliability_nees", "flag"])
         for i, pid in enumerate(r.point_ids):
-            flag = ("unlocatable blunder: rejected" if pid in unloc else "unverifiable" if pid in unver
-                    else "not estimated" if not np.isfinite(r.points_lon_lat_h[i]).all() else "")
             w.writerow([pid, r.point_role[i], *(repr(float(x)) for x in r.points_lon_lat_h[i]),
-                        *(f"{x:.4f}" for x in sig[i]),
-                        *(repr(float(C[i, a, b])) for a, b in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))),
-                        f"{rel[i]:.1f}", flag])
+                        *(f"{x:.4f}" for x in sig[i]), *(repr(float(C[i, a, b])) for a, b in terms),
+                        f"{rel[i]:.1f}", flags[i]])
+    feats = []  # the same in GeoJSON (RFC 7946: WGS84 lon, lat, ellipsoidal h; no geometry where not estimated)
+    for i, pid in enumerate(r.point_ids):
+        ok = np.isfinite(r.points_lon_lat_h[i]).all()
+        props = {"id": pid, "role": str(r.point_role[i]), "sigma_e_m": sig[i, 0], "sigma_n_m": sig[i, 1],
+                 "sigma_u_m": sig[i, 2], **{n: C[i, a, b] for n, (a, b) in zip(cov_names, terms)},
+                 "reliability_nees": rel[i], "flag": flags[i]}
+        feats.append({"type": "Feature", "properties": props,
+                      "geometry": {"type": "Point", "coordinates": r.points_lon_lat_h[i]} if ok else None})
+    (out / "points.geojson").write_text(json_text({"type": "FeatureCollection", "features": feats}))
     said.out(to_markdown(rep))
     for w in warnings:
         said.err(f"sensorgraph: warning: {w}")

@@ -837,6 +837,13 @@ def test_triangulate_command_line_end_to_end(tmp_path):
         np.testing.assert_array_equal(got, C[[0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]])
         assert (r["flag"] == "unlocatable blunder: rejected") == (pid in whole)
         assert (r["flag"] == "unverifiable") == (pid in lib.unverifiable_points and pid not in whole)
+    # points.geojson: the same points, coordinates and covariances
+    feats = _json.loads((out / "points.geojson").read_text())["features"]
+    assert [f["properties"]["id"] for f in feats] == list(lib.point_ids)
+    for f, P, C in zip(feats, lib.points_lon_lat_h, lib.points_cov_enu_m2):
+        if f["geometry"] is not None:
+            np.testing.assert_array_equal(f["geometry"]["coordinates"], P)
+            assert f["properties"]["cov_nu_m2"] == C[1, 2]
 
 
 def test_observation_tests_closed_form_2x2_matches_eigh():

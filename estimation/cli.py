@@ -205,6 +205,11 @@ def _cmd_project(args) -> int:
     m = _load(args.file)
     ids = []
     lon, lat, h = _points(args, ("lon_deg", "lat_deg", "h_m"), ids)
+    off = np.flatnonzero(~((lat >= -90.0) & (lat <= 90.0) & (lon >= -180.0) & (lon <= 360.0)))
+    if off.size:
+        i = int(off[0])
+        raise CLIError(f"{args.csv + ': line ' + str(i + 2) if args.csv else 'point ' + str(i + 1)}: lon_deg "
+                       f"{lon[i]:g}, lat_deg {lat[i]:g} is not a place on the globe")
     try:
         col, row = m.project(lon, lat, h)
     except ValueError as exc:
@@ -912,6 +917,10 @@ class _Said:
             print(text, file=stream)
 
 
+MEAS_FLAG_SCALE = 5.0  # measurements this many times noisier than stated (p < 1e-6): a flagged result
+MEAS_FLAG = "the image measurements scatter"
+VF_FLAG = "the adjustment's residuals are"
+FLAGS = ("check points disagree", MEAS_FLAG, VF_FLAG)  # warnings that make the exit status 1
 MAX_FIT_RMS_PX = 10.0  # GCP residuals after a bias compensation beyond this: not a refinement
 MAX_SIGMA_SCALE = 10.0  # ... when also this many times the measurement sigma
 
@@ -957,6 +966,13 @@ def _refine_into(args, models, pts, obs, datums, sigma_source, stems, out, final
             report.update(_compensation_report(r, args.rpc))
             warnings += [_image_names(w, args.rpc) for w in r.warnings]
             _refuse_failed_fit(r, args)
+            meas = next((c for c in r.variance_components if c.group == "image measurements"), None)
+            if meas is not None and np.isfinite(meas.factor) and meas.sigma_scale > MEAS_FLAG_SCALE \
+                    and meas.p_value < 1e-6:
+                warnings.append(f"{MEAS_FLAG} {meas.sigma_scale:.3g} x the stated sigma (variance factor "
+                                f"{meas.factor:.3g}, p = {meas.p_value:.2g}) after the GCP screening: a blunder among "
+                                "the tie or check point measurements (they are not screened), or the stated sigma "
+                                "is too small")
             written = []
             for m, (src, fm) in enumerate(zip(args.rpc, r.models)):
                 if fm is None:
@@ -1011,7 +1027,7 @@ def _refine_into(args, models, pts, obs, datums, sigma_source, stems, out, final
     b, a = report.get("gcp_rms_px_before"), report.get("gcp_rms_px_after")
     where = f"report: {final / 'report.json'}, {final / 'report.html'}"
     said.out(f"GCP residuals {b:.3f} px RMS before, {a:.3f} px after; {where}" if b is not None else where)
-    return 1 if any(w.startswith("check points disagree") for w in warnings) else 0
+    return 1 if any(w.startswith(FLAGS) for w in warnings) else 0
 
 
 def _refine_html(report, r, check, args, out) -> dict:
@@ -1222,6 +1238,15 @@ def _block_result_warnings(r, block) -> list:
     flag = _check_flag(r.check_nees_p_value, 0 if r.check is None else len(r.check.ids))
     if flag:
         out.append(flag)
+    reweighted = any(c.applied for c in r.variance_components)
+    if not reweighted and r.dof > 0 and np.isfinite(r.variance_factor) and r.variance_factor > MEAS_FLAG_SCALE**2 / 4:
+        from scipy.stats import chi2
+
+        p = float(chi2.sf(r.variance_factor * r.dof, r.dof))
+        if p < 1e-6:
+            out.append(f"{VF_FLAG} {np.sqrt(r.variance_factor):.3g} x the stated sigmas (variance factor "
+                       f"{r.variance_factor:.3g}, p = {p:.2g}): undetected blunders or sigmas too small; the "
+                       "covariances are too optimistic (--variance-components test rescales them)")
     obs = block.observations
     gone = np.isin(np.arange(obs.point.size), [x.index for x in r.rejected])
     for i in np.flatnonzero(block.points.role == "gcp"):
@@ -1343,7 +1368,7 @@ def _triangulate_into(args, block, r, out, final, said) -> int:
                 f"blunder could not be located: {', '.join(r.unlocatable_points[:10])})" if r.unlocatable_points
                 else "")
              + f"; report written to {(final / Path(paths['html']).name).resolve()}")
-    return 1 if any(w.startswith("check points disagree") for w in warnings) else 0
+    return 1 if any(w.startswith(FLAGS) for w in warnings) else 0
 
 
 def block_sigma_implicit(path) -> bool:
@@ -1457,7 +1482,9 @@ def _prior_dominated_section(r) -> dict | None:
 # library parameter names in messages -> the command-line options (or plain words) a user knows
 _CLI_WORDS = {"`n_layers`": "--layers", "`snooping_alpha`": "--alpha", "`min_angle_deg`": "--min-angle-deg",
               "`regularization`": "--regularization", "`tol_px`": "--tol-px", "`den_tol`": "the denominator tolerance",
-              "`rank_rtol`": "the rank tolerance", " (see `domain_margin`)": ""}
+              "`rank_rtol`": "the rank tolerance", " (see `domain_margin`)": "",
+              "`lat_off`": "LAT_OFF", "`long_off`": "LONG_OFF", "`line_den_coeff`": "LINE_DEN_COEFF",
+              "`samp_den_coeff`": "SAMP_DEN_COEFF"}
 
 
 def _cli_words(msg: str) -> str:
@@ -1715,7 +1742,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "over the image box and height range of FILE, solved for the chosen form; prints the check-grid "
                        "error (pixels) and writes the model (.RPB, .json = GDAL metadata, else _rpc.txt).")
     a.add_argument("file", help="input RPC (any supported format)")
-    a.add_argument("out", help="output file")
+    a.add_argument("out", help="output file: .rpb (DigitalGlobe), .json (GDAL RPC metadata) or .txt (_rpc.txt)")
     a.add_argument("--overwrite", action="store_true", help="replace an existing OUT file")
     a.add_argument("--order", type=int, choices=(1, 2, 3), default=3)
     a.add_argument("--same-denominator", action="store_true", help="common denominator (order 1: the DLT)")
@@ -1753,6 +1780,13 @@ def main(argv: list[str] | None = None) -> int:
     or id); 141 the reader of standard output went away (``| head``). Tracebacks
     only with ``--debug``.
     """
+    import signal
+
+    def _terminate(signum, frame):  # SIGTERM cleans up (staging files and folders) as Ctrl-C does
+        raise KeyboardInterrupt
+
+    with contextlib.suppress(ValueError):  # not in the main thread: leave the handler alone
+        signal.signal(signal.SIGTERM, _terminate)
     try:
         args = build_parser().parse_args(argv)
     except SystemExit as exc:  # usage errors (2), --help and --version (0): argparse has printed them

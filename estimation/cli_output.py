@@ -170,6 +170,9 @@ def atomic_path(path):
     p = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".part", dir=p.parent)
     os.close(fd)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it private (0600); an output gets the usual mode
     try:
         yield Path(tmp)
         os.replace(tmp, p)

@@ -306,7 +306,7 @@ class DEM:
         if H.ndim != 2 or H.shape[0] < 2 or H.shape[1] < 2:
             raise ValueError(f"`heights_m` must be a 2-D raster of at least 2 x 2 nodes, got shape {H.shape}")
         if np.isinf(H).any():
-            raise ValueError("`heights_m` must be finite or NaN (nodata), got infinite values")
+            raise ValueError("the DEM's heights must be finite or nodata, got infinite values")
         if not np.isfinite(H).any():
             raise ValueError("the DEM has no valid height (every node is nodata)")
         H.setflags(write=False)

@@ -131,6 +131,12 @@ def cmd_locate(args) -> int:
                     overwrite=args.overwrite)
     model = _load(args.model)
     ids, col, row, sig = read_pixels(args.csv)
+    u = np.maximum(np.abs((col - model.samp_off) / model.samp_scale), np.abs((row - model.line_off) / model.line_scale))
+    far = np.flatnonzero(u > 1.5)
+    if far.size:
+        i = int(far[0])
+        raise CLIError(f"{args.csv}: point {ids[i]!r}: col {col[i]:.6g}, row {row[i]:.6g} px is outside the image of "
+                       f"{args.model} (more than 1.5 half-widths from its centre); {far.size} point(s) like it")
     try:
         dem = read_dem(args.dem, datum=args.dem_datum, sigma_m=args.dem_sigma_m)
     except (ValueError, RuntimeError) as exc:

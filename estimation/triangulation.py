@@ -771,8 +771,8 @@ def read_block(path, *, default_sigma_px: float = 1.0) -> Block:
                              f"(also observations[{seen[pt, im]}])")
         seen[pt, im] = n
         sig = _finite_float(e.get("sigma_px", default_sigma_px), f"{w}: `sigma_px`")
-        if not sig > 0:
-            raise ValueError(f"{w}: `sigma_px` must be > 0 pixels, got {e.get('sigma_px')!r}")
+        if not 1e-6 <= sig <= 1e6:  # beyond: a typo (1e-9 px made the block look undetermined)
+            raise ValueError(f"{w}: `sigma_px` must be a number of pixels in 1e-06..1e+06, got {e.get('sigma_px')!r}")
         rows.append((pidx[pt], iidx[im], _finite_float(_need(e, "col_px", w), f"{w}: `col_px`"),
                      _finite_float(_need(e, "row_px", w), f"{w}: `row_px`"), sig))
     cols = list(zip(*rows)) if rows else [[], [], [], [], []]

@@ -508,3 +508,34 @@ def test_project_warns_of_points_outside_the_ground_box(capsys):
     cap = capsys.readouterr()
     assert len(_csv(cap.out)) == 2 and "outside the RPC's ground box" in cap.err and "points 2" in cap.err
     assert main(["rpc", "project", RPC, "--lon-deg", "5.5", "--lat-deg", "43.25", "--h-m", "100"]) == 0
+
+
+def test_refine_flags_measurements_far_noisier_than_stated(tmp_path, capsys):
+    """A 40 px blunder on one tie point measurement (tie points are not screened, GCPs are): the
+    measurements' variance factor says the stated 0.5 px is far too small; the result is written
+    but flagged (warning, exit 1). Without the blunder: exit 0."""
+    from studies.scenes import rpc_block
+
+    models = [read_rpc(f) for f in TRI]
+    pts, obs = rpc_block(models, np.random.default_rng(12), n_gcp=8, n_check=0, n_tie=6, sigma_px=0.5)
+
+    def write(col, path):
+        lines = ["id,lon_deg,lat_deg,h_m,role,sigma_px," + ",".join(f"col_px_{k},row_px_{k}" for k in range(3))]
+        for i, pid in enumerate(pts.ids):
+            px = {int(m): (float(col[j]), float(obs.row[j])) for j, (p, m) in enumerate(zip(obs.point, obs.image))
+                  if p == i}
+            coords = (f"{float(pts.lon_deg[i])!r},{float(pts.lat_deg[i])!r},{float(pts.h_m[i])!r}"
+                      if pts.role[i] != "tie" else "0,0,0")
+            lines.append(f"{pid},{coords},{pts.role[i]},0.5," + ",".join(
+                f"{px[k][0]!r},{px[k][1]!r}" if k in px else "," for k in range(3)))
+        path.write_text("\n".join(lines) + "\n")
+
+    write(obs.col, tmp_path / "good.csv")
+    assert main(["refine", *TRI, "--gcps", str(tmp_path / "good.csv"), "--out", str(tmp_path / "a")]) == 0
+    col = obs.col.copy()
+    k = int(np.flatnonzero(pts.role[obs.point] == "tie")[0])
+    col[k] += 40.0
+    write(col, tmp_path / "bad.csv")
+    capsys.readouterr()
+    assert main(["refine", *TRI, "--gcps", str(tmp_path / "bad.csv"), "--out", str(tmp_path / "b")]) == 1
+    assert "the image measurements scatter" in capsys.readouterr().err and (tmp_path / "b" / "report.json").exists()

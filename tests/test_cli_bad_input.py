@@ -78,6 +78,8 @@ def files(tmp_path_factory):
     f["meas_twice"].write_text("point_id,image,col_px,row_px\np1,0,100,200\np1,1,110,190\np1,0,101,201\n")
     f["meas_far"] = d / "meas_far.csv"
     f["meas_far"].write_text("point_id,image,col_px,row_px\np1,0,100,200\np1,1,1e9,190\n")
+    f["pix_far"] = d / "pix_far.csv"
+    f["pix_far"].write_text("point_id,col_px,row_px\nq1,100,200\nq2,1e6,200\n")
     f["meas_sigma"] = d / "meas_sigma.csv"
     f["meas_sigma"].write_text("point_id,image,col_px,row_px,sigma_px\np1,0,100,200,0\np1,1,110,190,1\n")
     # GCPs for refine: the real QuickBird points as CSV, and broken copies
@@ -186,8 +188,8 @@ CASES = [
     # name, argv, exit status, message pattern, paths that must not exist afterwards
     ("info: missing file", "rpc info {dir}/nope_RPC.txt", 2, r"nope_RPC\.txt: cannot read", ()),
     ("info: not an RPC", "rpc info {garbage}", 2, r"garbage_RPC\.txt", ()),
-    ("info: LAT_OFF 95", "rpc info {lat95}", 2, r"lat95_rpc\.txt: .*`lat_off` must be a latitude", ()),
-    ("check: denominators all zero", "rpc check {zden}", 2, r"zden_rpc\.txt: .*`line_den_coeff` is all zero", ()),
+    ("info: LAT_OFF 95", "rpc info {lat95}", 2, r"lat95_rpc\.txt: .*LAT_OFF must be a latitude", ()),
+    ("check: denominators all zero", "rpc check {zden}", 2, r"zden_rpc\.txt: .*LINE_DEN_COEFF is all zero", ()),
     ("check: --grid 100000", "rpc check {rpc} --grid 100000", 2, r"--grid: must be <= 1000", ()),
     ("intersect: --sigma-px 1e300", "intersect --rpc {rpc} --rpc {rpc} --csv {meas} --sigma-px 1e300", 2,
      r"--sigma-px: must be a number of pixels in", ()),
@@ -313,6 +315,10 @@ CASES = [
     ("study: no name", "study", 2, r"give a study name: bench-distributed", ()),
     ("fit-rpc: one layer (named as the option)", "fit-rpc {rpc} {dir}/one_rpc.txt --layers 1", 2,
      r"use --layers >= 2", ("{dir}/one_rpc.txt",)),
+    ("locate: a pixel outside the image", "locate {rpc} --dem {dir}/none.tif --csv {pix_far} --dem-sigma-m 1", 2,
+     r"pix_far\.csv: point 'q2': col 1e\+06, row 200 px is outside the image", ()),
+    ("project: latitude 95", "rpc project {rpc} --lon-deg 5.5 --lat-deg 95 --h-m 0", 2,
+     r"point 1: lon_deg 5\.5, lat_deg 95 is not a place on the globe", ()),
     ("no subcommand", "", 2, r"required", ()),
 ]
 
@@ -453,3 +459,16 @@ def test_wrong_control_is_flagged(files, capsys, tmp_path):
     main(["--quiet", "triangulate", str(f), "--out", str(tmp_path / "g")])
     err = capsys.readouterr().err
     assert f"GCP {blk['points'][g]['id']!r}: all" in err and "coordinates (or id) are probably wrong" in err
+
+
+def test_outputs_get_the_usual_file_mode(tmp_path):
+    """Files written under a temporary name get the mode the umask gives (mkstemp makes them 0600)."""
+    import os
+
+    from estimation.cli_output import atomic_file
+
+    with atomic_file(tmp_path / "x.csv") as f:
+        f.write("a\n")
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (tmp_path / "x.csv").stat().st_mode & 0o777 == 0o666 & ~umask

@@ -265,8 +265,9 @@ def test_block_file_and_command_line_with_ephemeris_and_orbit(scene, tmp_path, c
     assert d["format"] == "sensorgraph-block/2"
     out = tmp_path / "out"
     # one plain adjustment (the blunder handling is tested above): the command line's path is the point
-    assert main(["triangulate", str(path), "--out", str(out), "--write-rpc", "--robust", "none",
-                 "--no-snooping"]) == 0
+    # (the scene holds blunders: a plain adjustment without tests is flagged, exit 1, for its variance factor)
+    rc = main(["triangulate", str(path), "--out", str(out), "--write-rpc", "--robust", "none", "--no-snooping"])
+    assert rc == (1 if scene.blunder.any() else 0) and (rc == 0 or "residuals are" in capsys.readouterr().err)
     md = (out / "report.md").read_text()
     assert "## Adjusted parameters" in md and "## Combinations determined by the priors" in md
     rep = json.loads((out / "report.json").read_text())

@@ -678,7 +678,8 @@ def test_block_file_errors(tmp_path):
     bad(lambda x: x["observations"].append(dict(o0)),
         rf"observations\[{len(d['observations'])}\]: point '{o0['point']}' is measured twice in image "
         rf"'{o0['image']}' \(also observations\[0\]\)")
-    bad(lambda x: x["observations"][0].update(sigma_px=0.0), r"observations\[0\]: `sigma_px` must be > 0")
+    bad(lambda x: x["observations"][0].update(sigma_px=0.0),
+        r"observations\[0\]: `sigma_px` must be a number of pixels in")
     (tmp_path / "y.json").write_text("{not json")
     with pytest.raises(ValueError, match="not JSON"):
         read_block(tmp_path / "y.json")

@@ -1534,50 +1534,26 @@ def _at_least(n, most=None):
     return parse
 
 
-def _sigma_px(text):
-    """An argparse type: a measurement sigma in pixels, in `SIGMA_PX_RANGE`."""
-    try:
-        x = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not sigma_px_ok(x):
-        raise argparse.ArgumentTypeError(f"must be a number of pixels in {SIGMA_PX_RANGE[0]:g}..{SIGMA_PX_RANGE[1]:g}, "
-                                         f"got {text!r}")
-    return x
+def _float_in(lo, hi, what, *, open_lo=False, open_hi=False):
+    """An argparse type: a finite number in [lo, hi] (open ends as asked); ``what`` describes the range."""
+    def parse(text):
+        try:
+            x = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        inside = (lo < x if open_lo else lo <= x) and (x < hi if open_hi else x <= hi)
+        if not (np.isfinite(x) and inside):
+            raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}")
+        return x
+    return parse
 
 
-def _angle_deg(text):
-    """An argparse type: an angle in [0, 90) degrees."""
-    try:
-        x = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not 0.0 <= x < 90.0:
-        raise argparse.ArgumentTypeError(f"must be in [0, 90) degrees, got {text!r}")
-    return x
-
-
-def _tolerance_px(text):
-    """An argparse type: a localisation tolerance in pixels, 1e-10..1 (below 1e-10 px, double
-    precision cannot tell a converged point from one that is not on a 40,000-pixel image)."""
-    try:
-        x = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not 1e-10 <= x <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be in 1e-10..1 pixels, got {text!r}")
-    return x
-
-
-def _probability(text):
-    """An argparse type: a number strictly between 0 and 1."""
-    try:
-        x = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not 0.0 < x < 1.0:
-        raise argparse.ArgumentTypeError(f"must be between 0 and 1, got {text!r}")
-    return x
+# a measurement sigma in pixels (SIGMA_PX_RANGE); an angle; a localisation tolerance (below 1e-10 px double
+# precision cannot tell a converged point on a 40,000-pixel image); a significance level
+_sigma_px = _float_in(*SIGMA_PX_RANGE, f"a number of pixels in {SIGMA_PX_RANGE[0]:g}..{SIGMA_PX_RANGE[1]:g}")
+_angle_deg = _float_in(0.0, 90.0, "in [0, 90) degrees", open_hi=True)
+_tolerance_px = _float_in(1e-10, 1.0, "in 1e-10..1 pixels")
+_probability = _float_in(0.0, 1.0, "between 0 and 1", open_lo=True, open_hi=True)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1502,22 +1502,6 @@ def _version() -> str:
         return "(not installed)"
 
 
-def _positive(kind, most=None):
-    """An argparse type: a number of ``kind`` (int or float) > 0 (and <= ``most``)."""
-    def parse(text):
-        try:
-            x = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"not {'an integer' if kind is int else 'a number'}: {text!r}") from None
-        if not (x > 0 and np.isfinite(x)):
-            raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
-        if most is not None and x > most:
-            raise argparse.ArgumentTypeError(f"must be <= {most:g}, got {text!r}")
-        return x
-    parse.__name__ = f"positive {kind.__name__}"
-    return parse
-
-
 def _at_least(n, most=None):
     """An argparse type: an integer >= n (and <= ``most``: grids beyond it would not fit in memory)."""
     def parse(text):

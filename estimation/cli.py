@@ -189,6 +189,16 @@ def _out(args):
         yield f
 
 
+def _distinct_inputs(files, option) -> None:
+    """Refuse the same model file given for two images (``option`` names how they were given)."""
+    from .cli_output import same_file
+
+    for a in range(len(files)):
+        for b in range(a):
+            if same_file(files[a], files[b]):
+                raise CLIError(f"{option} {files[a]} is given twice (images {b} and {a}): each image needs its own RPC")
+
+
 def _about(path, exc) -> str:
     """``exc``'s message prefixed by the file it is about, unless it already names it first."""
     msg = str(exc)
@@ -196,6 +206,8 @@ def _about(path, exc) -> str:
 
 
 def _check_out(args, *inputs, suffixes=(".csv",)):
+    if args.out is not None and not args.out.strip():
+        raise CLIError("--out is empty: name a file, or leave --out out for standard output")
     if args.out:
         output_file(args.out, inputs=[x for x in inputs if x], suffixes=suffixes, overwrite=args.overwrite)
 
@@ -290,7 +302,11 @@ def _read_measurements(path: str, n_images: int):
         reader = StrictDictReader(f, path)
         if reader.fieldnames is None:
             raise CLIError(f"{path}: empty file, expected a header with {', '.join(need)}[, sigma_px]")
-        if "image" not in reader.fieldnames and any(n.startswith("col_px_") for n in reader.fieldnames):
+        wide = [n for n in reader.fieldnames if n.startswith(("col_px_", "row_px_"))]
+        if wide and "image" in reader.fieldnames:
+            raise CLIError(f"{path}: line 1: columns of both layouts (`image` with col_px, row_px, and {wide[0]}): "
+                           "give one row per measurement or one row per point")
+        if wide:
             return _read_wide_measurements(path, reader, n_images)
         missing = [n for n in need if n not in reader.fieldnames]
         if missing:
@@ -377,6 +393,7 @@ def _cmd_intersect(args) -> int:
 
     out_datum = _datum_name(args.output_datum, "--output-datum")
     _check_out(args, *args.rpc, args.csv, suffixes=(".csv", ".geojson", ".json"))
+    _distinct_inputs(args.rpc, "--rpc")
     models = [_load(f) for f in args.rpc]
     if len(models) < 2:
         raise CLIError("give at least two --rpc files (one per image)")
@@ -886,6 +903,7 @@ def _compensation_report(r, files) -> dict:
 
 def _cmd_refine(args) -> int:
     datum = _datum_name(args.vertical_datum, "--vertical-datum")
+    _distinct_inputs(args.rpc, "RPC")
     models = [_load(f) for f in args.rpc]
     pts, obs, datums, sigma_source = read_gcps(args.gcps, len(models), datum, args.sigma_px, args.crs)
     if not (pts.role == "gcp").any():
@@ -1549,9 +1567,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"sensorgraph {_version()}")
     p.add_argument("--debug", action="store_true", help="show the traceback of an internal error")
     p.add_argument("--quiet", action="store_true", help="no progress lines on standard error")
-    sub = p.add_subparsers(dest="command", required=True)
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     rpc = sub.add_parser("rpc", help="rational polynomial camera tools")
-    rs = rpc.add_subparsers(dest="rpc_command", required=True)
+    rs = rpc.add_subparsers(dest="rpc_command", required=True, metavar="{info,check,project,localize,convert}")
 
     a = rs.add_parser("info", help="summarise an RPC file (any supported format)")
     a.add_argument("file", help="RPC file: _rpc.txt, .RPB, ISD XML, DIMAP, ALOS, GDAL VRT/JSON, SatNeRF JSON")

@@ -209,8 +209,8 @@ def staged_folder(out, *, overwrite: bool = False, inputs=(), option: str = "--o
     """An output folder written in one step.
 
     Yields a hidden staging folder beside ``out``; when the block exits without an
-    exception its files are moved into ``out`` (created, with missing parents), else
-    the staging folder is removed and ``out`` is as it was.
+    exception its files are moved into ``out`` (created; its parent must exist, as for
+    output files), else the staging folder is removed and ``out`` is as it was.
 
     Raises
     ------
@@ -224,8 +224,9 @@ def staged_folder(out, *, overwrite: bool = False, inputs=(), option: str = "--o
     if o.is_dir() and any(o.iterdir()) and not overwrite:
         raise CLIError(f"{option} {out}: folder is not empty; give --overwrite to write into it (files of the "
                        "same name are replaced) or name another folder")
+    if not o.parent.is_dir():
+        raise CLIError(f"{option} {out}: folder {o.parent} does not exist")
     try:
-        o.parent.mkdir(parents=True, exist_ok=True)
         stage = Path(tempfile.mkdtemp(prefix=f".{o.name}.", suffix=".part", dir=o.parent))
     except OSError as exc:
         raise CLIError(f"{option} {out}: cannot create the folder: {exc.strerror or exc}") from None

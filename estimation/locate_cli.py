@@ -48,6 +48,9 @@ def read_pixels(path: str):
         reader = StrictDictReader(f, path)
         if reader.fieldnames is None:
             raise CLIError(f"{path}: empty file, expected a header with {', '.join(need)}[, sigma_px]")
+        if "image" in reader.fieldnames or any(n.startswith("col_px_") for n in reader.fieldnames):
+            raise CLIError(f"{path}: line 1: locate positions one image's pixels; this file has measurements of "
+                           "several images (an `image` or col_px_k column): use intersect, or one file per image")
         missing = [n for n in need if n not in reader.fieldnames]
         if missing:
             raise CLIError(f"{path}: line 1: missing column(s) {', '.join(missing)}; "
@@ -122,8 +125,8 @@ def cmd_locate(args) -> int:
 
     from .dem import LOCATE_STATUS, locate_on_dem, read_dem
 
-    if args.dem_sigma_m is not None and not (args.dem_sigma_m >= 0 and np.isfinite(args.dem_sigma_m)):
-        raise CLIError(f"--dem-sigma-m must be a non-negative number of metres, got {args.dem_sigma_m}")
+    if args.dem_sigma_m is not None and not (0 <= args.dem_sigma_m <= 1000.0):
+        raise CLIError(f"--dem-sigma-m must be a number of metres in 0..1000, got {args.dem_sigma_m}")
     if not sigma_px_ok(args.sigma_px):
         raise CLIError(f"--sigma-px must be a positive number of pixels, got {args.sigma_px}")
     if args.out:

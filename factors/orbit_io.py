@@ -74,6 +74,9 @@ def _number(value, where, field, integer=False):
         raise ValueError(f"{where}: {exc}") from None
 
 
+WGS84_POLAR_RADIUS_M = 6_356_752.314  # b of WGS84: no orbit's perigee lies below it
+
+
 def orbit_from_dict(d: dict, where: str = "orbit") -> OrbitalPushbroom:
     """The model of a mapping written by `orbit_to_dict`.
 
@@ -103,6 +106,10 @@ def orbit_from_dict(d: dict, where: str = "orbit") -> OrbitalPushbroom:
         raise ValueError(f"{where}: unknown field(s) {['params.' + n for n in unknown]}; "
                          "expected the names of ORBIT_PARAMS")
     kw = {k: _number(_get(d, k, where, ""), where, k, k in _INTEGERS) for k in _SCALARS}
+    a, e = vec[ORBIT_PARAMS.index("a_m")], vec[ORBIT_PARAMS.index("e")]
+    if np.isfinite(a) and np.isfinite(e) and 0 <= e < 1 and a * (1.0 - e) <= WGS84_POLAR_RADIUS_M:
+        raise ValueError(f"{where}: `params.a_m` {a:g} m with e {e:g} puts the perigee inside the Earth (polar "
+                         f"radius {WGS84_POLAR_RADIUS_M:.0f} m): a semi-major axis in metres from the Earth's centre")
     try:
         return OrbitalPushbroom(vec, **kw)
     except (TypeError, ValueError) as exc:

@@ -465,6 +465,12 @@ class RPCModel:
             object.__setattr__(self, name, _finite_scalar(name, getattr(self, name), nonzero=True))
         for name in COEFFICIENT_BLOCKS:
             object.__setattr__(self, name, _as_coeffs(name, getattr(self, name)))
+        for name in ("samp_off", "line_off", "samp_scale", "line_scale"):
+            if not abs(getattr(self, name)) <= 1e8:
+                raise ValueError(f"`{name}` must be a number of pixels below 1e8 in magnitude, got {getattr(self, name)}")
+        for name in ("height_off", "height_scale"):
+            if not abs(getattr(self, name)) <= 1e5:
+                raise ValueError(f"`{name}` must be a height in metres below 1e5 in magnitude, got {getattr(self, name)}")
         if not -90.0 <= self.lat_off <= 90.0:
             raise ValueError(f"`lat_off` must be a latitude in [-90, 90] degrees, got {self.lat_off}")
         if not -180.0 <= self.long_off <= 360.0:

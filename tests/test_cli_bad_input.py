@@ -34,6 +34,8 @@ def files(tmp_path_factory):
     f = {"dir": d}
     f["rpc"] = d / "RPC.XML"
     shutil.copy(PLEIADES, f["rpc"])
+    f["rpc2"] = d / "RPC2.XML"
+    shutil.copy(rpc_path("s2p_phr1a_calanques2_RPC.XML"), f["rpc2"])
     f["qb"] = d / "qb_rpc.json"
     shutil.copy(QB, f["qb"])
     for name in ("a", "b"):  # two images whose RPC files have the same name (vendors do this)
@@ -47,6 +49,15 @@ def files(tmp_path_factory):
     f["zden"] = d / "zden_rpc.txt"
     f["zden"].write_text("\n".join(ln.split(":")[0] + ": 0" if ln.startswith("LINE_DEN_COEFF") else ln
                                    for ln in text.splitlines()))
+    f["bigoff"] = d / "bigoff_rpc.txt"
+    f["bigoff"].write_text("\n".join("SAMP_OFF: 1e308" if ln.startswith("SAMP_OFF") else ln for ln in text.splitlines()))
+    from studies.make_example_block import OUT as EXAMPLE
+
+    shutil.copytree(EXAMPLE, d / "example")
+    orbit = json.loads((d / "example" / "spot.orbit.json").read_text())
+    orbit["params"]["a_m"] = 1000.0
+    (d / "example" / "spot.orbit.json").write_text(json.dumps(orbit))
+    f["example"] = d / "example" / "block.json"
     f["ground"] = d / "ground.csv"
     f["ground"].write_text("lon_deg,lat_deg,h_m\n5.5,43.25,100\n5.52,43.27,120\n")
     f["bom"] = d / "bom.csv"
@@ -72,6 +83,8 @@ def files(tmp_path_factory):
     # measurements for intersect
     f["meas"] = d / "meas.csv"
     f["meas"].write_text("point_id,image,col_px,row_px\np1,0,100,200\np1,1,110,190\n")
+    f["meas_both"] = d / "meas_both.csv"
+    f["meas_both"].write_text("point_id,image,col_px,row_px,col_px_0,row_px_0\np1,0,100,200,100,200\n")
     f["meas_img"] = d / "meas_img.csv"
     f["meas_img"].write_text("point_id,image,col_px,row_px\np1,0,100,200\np1,7,110,190\n")
     f["meas_twice"] = d / "meas_twice.csv"
@@ -191,10 +204,13 @@ CASES = [
     ("info: LAT_OFF 95", "rpc info {lat95}", 2, r"lat95_rpc\.txt: .*LAT_OFF must be a latitude", ()),
     ("check: denominators all zero", "rpc check {zden}", 2, r"zden_rpc\.txt: .*LINE_DEN_COEFF is all zero", ()),
     ("check: --grid 100000", "rpc check {rpc} --grid 100000", 2, r"--grid: must be <= 1000", ()),
-    ("intersect: --sigma-px 1e300", "intersect --rpc {rpc} --rpc {rpc} --csv {meas} --sigma-px 1e300", 2,
+    ("intersect: --sigma-px 1e300", "intersect --rpc {rpc} --rpc {rpc2} --csv {meas} --sigma-px 1e300", 2,
      r"--sigma-px: must be a number of pixels in", ()),
-    ("intersect: --min-angle-deg 400", "intersect --rpc {rpc} --rpc {rpc} --csv {meas} --min-angle-deg 400", 2,
+    ("intersect: --min-angle-deg 400", "intersect --rpc {rpc} --rpc {rpc2} --csv {meas} --min-angle-deg 400", 2,
      r"--min-angle-deg: must be in \[0, 90\)", ()),
+    ("info: SAMP_OFF 1e308", "rpc info {bigoff}", 2, r"`samp_off` must be a number of pixels below 1e8", ()),
+    ("triangulate: an orbit inside the Earth", "triangulate {example} --out " + NEW, 2,
+     r"images\[2\]: `model` 'spot\.orbit\.json': .*perigee inside the Earth", (NEW,)),
     ("check: --grid 0", "rpc check {rpc} --grid 0", 2, r"--grid: must be >= 2", ()),
     ("check: --tol-px 0", "rpc check {rpc} --tol-px 0", 2, r"--tol-px: must be in 1e-10..1 pixels", ()),
     ("check: --layers -1", "rpc check {rpc} --layers -1", 2, r"--layers: must be >= 1", ()),
@@ -220,8 +236,8 @@ CASES = [
      "header has 3", ()),
     ("project: a missing value", "rpc project {rpc} --csv {short}", 2, r"short\.csv: line 2: 2 field\(s\)", ()),
     ("project: no data rows", "rpc project {rpc} --csv {header_only}", 2, r"no data rows", ()),
-    ("intersect: no data rows", "intersect --rpc {rpc} --rpc {rpc} --csv {meas_header}", 2, r"no data rows", ()),
-    ("intersect: empty point id", "intersect --rpc {rpc} --rpc {rpc} --csv {meas_noid}", 2,
+    ("intersect: no data rows", "intersect --rpc {rpc} --rpc {rpc2} --csv {meas_header}", 2, r"no data rows", ()),
+    ("intersect: empty point id", "intersect --rpc {rpc} --rpc {rpc2} --csv {meas_noid}", 2,
      r"line 2: field `point_id`: empty", ()),
     ("localize: --tol-px -1", "rpc localize {rpc} --col-px 1 --row-px 1 --h-m 1 --tol-px -1", 2,
      r"--tol-px: must be in 1e-10..1 pixels", ()),
@@ -238,18 +254,30 @@ CASES = [
      ("{dir}/f_rpc.txt",)),
     ("fit-rpc: OUT in a missing folder", "fit-rpc {rpc} {dir}/nowhere/f_rpc.txt", 2, r"does not exist",
      ("{dir}/nowhere",)),
+    ("intersect: the same RPC twice", "intersect --rpc {rpc} --rpc {rpc} --csv {meas}", 2,
+     r"--rpc .*RPC\.XML is given twice \(images 0 and 1\)", ()),
+    ("intersect: both layouts", "intersect --rpc {rpc} --rpc {rpc2} --csv {meas_both}", 2,
+     r"columns of both layouts", ()),
+    ("refine: --out in a missing folder", "refine {qb} --gcps {gcps} --out {dir}/nowhere/deep/x", 2,
+     r"folder .*nowhere/deep does not exist", ("{dir}/nowhere",)),
+    ("intersect: --out empty", "intersect --rpc {rpc} --rpc {rpc2} --csv {meas} --out=", 2, r"--out is empty", ()),
+    ("locate: a multi-image file", "locate {rpc} --dem {dir}/none.tif --csv {meas} --dem-sigma-m 1", 2,
+     r"meas\.csv: line 1: locate positions one image's pixels", ()),
+    ("locate: --dem-sigma-m 1e9", "locate {rpc} --dem {dir}/none.tif --csv {pix_far} --dem-sigma-m 1e9", 2,
+     r"--dem-sigma-m must be a number of metres in 0\.\.1000", ()),
+    ("rpc: no subcommand", "rpc", 2, r"required: \{{info,check,project,localize,convert\}}", ()),
     ("intersect: one image", "intersect --rpc {rpc} --csv {meas}", 2, r"at least two --rpc", ()),
-    ("intersect: image index", "intersect --rpc {rpc} --rpc {rpc} --csv {meas_img}", 2,
+    ("intersect: image index", "intersect --rpc {rpc} --rpc {rpc2} --csv {meas_img}", 2,
      r"meas_img\.csv: line 3: field `image`: 7", ()),
-    ("intersect: a pixel of 1e9", "intersect --rpc {rpc} --rpc {rpc} --csv {meas_far}", 2,
+    ("intersect: a pixel of 1e9", "intersect --rpc {rpc} --rpc {rpc2} --csv {meas_far}", 2,
      r"meas_far\.csv: point 'p1': its measurement in image 1 .* is outside that image", ()),
-    ("intersect: measured twice", "intersect --rpc {rpc} --rpc {rpc} --csv {meas_twice}", 2,
+    ("intersect: measured twice", "intersect --rpc {rpc} --rpc {rpc2} --csv {meas_twice}", 2,
      r"line 4: point 'p1' is measured twice in image 0", ()),
-    ("intersect: sigma_px 0", "intersect --rpc {rpc} --rpc {rpc} --csv {meas_sigma}", 2,
+    ("intersect: sigma_px 0", "intersect --rpc {rpc} --rpc {rpc2} --csv {meas_sigma}", 2,
      r"line 2: field `sigma_px`", ()),
-    ("intersect: --sigma-px 0", "intersect --rpc {rpc} --rpc {rpc} --csv {meas} --sigma-px 0", 2,
+    ("intersect: --sigma-px 0", "intersect --rpc {rpc} --rpc {rpc2} --csv {meas} --sigma-px 0", 2,
      r"--sigma-px: must be a number of pixels in", ()),
-    ("intersect: --out extension", "intersect --rpc {rpc} --rpc {rpc} --csv {meas} --out {dir}/p.shp", 2,
+    ("intersect: --out extension", "intersect --rpc {rpc} --rpc {rpc2} --csv {meas} --out {dir}/p.shp", 2,
      r"extension '\.shp'", ("{dir}/p.shp",)),
     ("refine: non-empty --out", "refine {qb} --gcps {gcps} --out {full}", 2, r"full_out: folder is not empty.*"
      r"--overwrite", ()),

@@ -232,8 +232,11 @@ class BlockImage:
                              f"Sensor), got {self.sensor!r}")
         if self.free is not None:
             free = tuple(self.free)
-            if not free or not all(isinstance(n, str) for n in free) or len(set(free)) != len(free):
-                raise ValueError(f"`free` of image {self.id!r} must be distinct parameter names, got {self.free!r}")
+            if not free:
+                raise ValueError(f"`free` of image {self.id!r} is empty: list the parameters to adjust, or leave "
+                                 "`free` out for the sensor's defaults")
+            if not all(isinstance(n, str) for n in free) or len(set(free)) != len(free):
+                raise ValueError(f"`free` of image {self.id!r} must be distinct parameter names, got {list(free)}")
             object.__setattr__(self, "free", free)
         opts = self._class_options()
         if self.free is not None and "free" not in opts:

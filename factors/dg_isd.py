@@ -229,7 +229,8 @@ def read_dg_isd(path, **model_options) -> EphemerisModel:
     bad = np.abs(np.linalg.norm(q, axis=1) - 1.0) > 1e-6
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
-        raise att.error(f"entry {i} is not a unit quaternion (norm {np.linalg.norm(q[i])!r})", "ATTLISTList/ATTLIST")
+        raise att.error(f"entry {i} is not a unit quaternion (norm {float(np.linalg.norm(q[i])):.9g})",
+                        "ATTLISTList/ATTLIST")
 
     # --- GEO -------------------------------------------------------------------------
     pd = geo.number("PRINCIPAL_DISTANCE/PD", positive=True)
@@ -244,7 +245,8 @@ def read_dg_isd(path, **model_options) -> EphemerisModel:
     if geo.elem.find("CAMERA_ATTITUDE") is not None:
         cam_q = np.array([geo.number(f"CAMERA_ATTITUDE/QCS{i}") for i in range(1, 5)])
         if abs(np.linalg.norm(cam_q) - 1.0) > 1e-6:
-            raise geo.error(f"QCS1..QCS4 must be a unit quaternion, norm {np.linalg.norm(cam_q)!r}", "CAMERA_ATTITUDE")
+            raise geo.error(f"QCS1..QCS4 must be a unit quaternion, norm {float(np.linalg.norm(cam_q)):.9g}",
+                            "CAMERA_ATTITUDE")
     else:
         cam_q = np.array([0.0, 0.0, 0.0, 1.0])
     band_path = f"DETECTOR_MOUNTING/BAND_{band}"

@@ -617,7 +617,8 @@ class SupportData:
         bad = np.abs(np.linalg.norm(q, axis=1) - 1.0) > 1e-6
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
-            raise ValueError(f"`att_q` must be unit quaternions (to 1e-6), row {i} has norm {np.linalg.norm(q[i])!r}")
+            raise ValueError(f"`att_q` must be unit quaternions (to 1e-6), row {i} has norm "
+                             f"{float(np.linalg.norm(q[i])):.9g}")
         set_("att_q", q)
         cq = np.array(self.cam_q, dtype=float)
         if cq.shape != (4,) or not np.all(np.isfinite(cq)) or abs(np.linalg.norm(cq) - 1.0) > 1e-6:

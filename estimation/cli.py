@@ -435,6 +435,13 @@ def _cmd_intersect(args) -> int:
     cols |= {"chi2": np.where(r.ok, r.chi2, np.nan), "dof": np.where(r.ok, r.dof, 0), "p_value": pv,
              "flag": [f"residuals fail their chi-square test (p = {p:.2g} < {args.alpha:g}): a blunder, a wrong "
                       "model or image order, or sigmas too small" if f else "" for p, f in zip(pv, flagged)]}
+    # a-posteriori sigmas: the a-priori ones times the square root of the variance factor pooled over the
+    # unflagged points, where that pool has the redundancy to estimate it
+    pool = r.ok & (r.dof > 0) & ~flagged
+    pool_dof = int(r.dof[pool].sum())
+    vf_pool = float(r.chi2[pool].sum() / pool_dof) if pool_dof >= MIN_POOL_DOF else float("nan")
+    post = r.sigma_enu_m * np.sqrt(vf_pool)
+    cols |= {"sigma_e_post_m": post[:, 0], "sigma_n_post_m": post[:, 1], "sigma_u_post_m": post[:, 2]}
     out = args.out
     if out and out.lower().endswith((".geojson", ".json")):
         feats = []
@@ -455,8 +462,9 @@ def _cmd_intersect(args) -> int:
     bad = int((r.status != 0).sum())
     heights = "h_m above the WGS84 ellipsoid" + ("; H_egm96_m above the EGM96 geoid" if out_datum == "egm96" else "")
     print(f"intersected {len(ids) - bad} of {len(ids)} point(s); a-posteriori variance factor "
-          f"{r.variance_factor:.3f} (1 when the pixel sigmas are right); covariances in m^2, east/north/up at each point; "
-          f"{heights}", file=sys.stderr)
+          f"{r.variance_factor:.3f} (1 when the pixel sigmas are right; {vf_pool:.3g} over the {pool_dof} degrees of "
+          f"freedom of the unflagged points, which scales the sigma_*_post_m columns); covariances in m^2 (a priori), "
+          f"east/north/up at each point; {heights}", file=sys.stderr)
     if flagged.any():
         worst = np.flatnonzero(flagged)[np.argsort(pv[flagged])][:5]
         print(f"sensorgraph: warning: {int(flagged.sum())} point(s) fail the chi-square test of their residuals "
@@ -466,6 +474,7 @@ def _cmd_intersect(args) -> int:
 
 
 _TEXT, _INTS = ("point_id", "message", "flag"), ("n_obs", "status", "dof")
+MIN_POOL_DOF = 10  # redundancy below which intersect gives no a-posteriori sigmas (NaN)
 
 
 def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma_px: float | None = None,
@@ -1620,8 +1629,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--rpc list), col_px, row_px and optionally sigma_px (pixels, (0, 0) = centre of the top-left pixel), one "
         "row per measurement; or one row per point with point_id, col_px_k, row_px_k per image k (as refine reads). "
         "Output: lon_deg, lat_deg (WGS84), h_m (above the ellipsoid), sigmas and covariance terms in metres "
-        "(east/north/up at each point), the intersection angle, residual RMS, a status per point, and the "
-        "chi-square test of each point's residuals (chi2, dof, p_value, flag). Exit status 1 when some points "
+        "(east/north/up at each point), the intersection angle, residual RMS, a status per point, the "
+        "chi-square test of each point's residuals (chi2, dof, p_value, flag), and a-posteriori sigmas "
+        "(sigma_*_post_m: scaled by the variance factor of the unflagged points, when they have 10 or more "
+        "degrees of freedom). Exit status 1 when some points "
         "could not be intersected or fail the test (their rows say why).",
     )
     a.add_argument("--rpc", action="append", required=True, help="RPC file of an image; repeat, in image order")

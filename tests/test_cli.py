@@ -539,3 +539,30 @@ def test_refine_flags_measurements_far_noisier_than_stated(tmp_path, capsys):
     capsys.readouterr()
     assert main(["refine", *TRI, "--gcps", str(tmp_path / "bad.csv"), "--out", str(tmp_path / "b")]) == 1
     assert "the image measurements scatter" in capsys.readouterr().err and (tmp_path / "b" / "report.json").exists()
+
+
+def test_intersect_a_posteriori_sigmas(tmp_path):
+    """Measurements with 0.5 px noise stated as 1 px: the a-posteriori sigmas (a-priori times the
+    root of the pooled variance factor) come out near the a-priori sigmas of the same points
+    stated at the true 0.5 px (ratio within 10 % over 300 points, 900 dof: the factor's sd is 5 %)."""
+    from studies.scenes import rpc_scene
+
+    models = [read_rpc(f) for f in TRI]
+    rng = np.random.default_rng(33)
+    sc = rpc_scene(models, 300, rng)
+    col = sc.col + rng.normal(0, 0.5, sc.col.shape)
+    row = sc.row + rng.normal(0, 0.5, sc.row.shape)
+
+    def run(sigma, name):
+        f = tmp_path / f"{name}.csv"
+        f.write_text("point_id,image,col_px,row_px\n" + "".join(
+            f"p{i},{m},{float(col[i, m])!r},{float(row[i, m])!r}\n" for i in range(300) for m in range(3)))
+        out = tmp_path / f"{name}_out.csv"
+        main(["intersect", *sum((["--rpc", r] for r in TRI), []), "--csv", str(f), "--sigma-px", sigma,
+              "--out", str(out)])
+        return _csv(out.read_text())
+
+    stated1, true05 = run("1", "a"), run("0.5", "b")
+    ratio = [float(a["sigma_u_post_m"]) / float(b["sigma_u_m"]) for a, b in zip(stated1, true05)]
+    assert abs(np.median(ratio) - 1.0) < 0.1, np.median(ratio)
+    assert float(stated1[0]["sigma_u_m"]) > 1.8 * float(true05[0]["sigma_u_m"])

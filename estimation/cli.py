@@ -1208,7 +1208,10 @@ def _cmd_triangulate(args) -> int:
 
     try:
         block = read_block(args.block, default_sigma_px=args.sigma_px or 1.0)
-    except (OSError, ValueError, KeyError, TypeError) as exc:
+    except OSError as exc:
+        raise CLIError(f"{args.block}: cannot read: {exc.strerror or exc}"
+                       + (f" ({exc.filename})" if exc.filename and str(exc.filename) != str(args.block) else "")) from exc
+    except (ValueError, KeyError, TypeError) as exc:
         raise CLIError(_about(args.block, exc)) from exc
     final = Path(args.out)
     inputs = [args.block, *(im.source for im in block.images if im.source)]

@@ -168,6 +168,8 @@ def atomic_path(path):
     temporary file is removed and ``path`` is untouched.
     """
     p = Path(path)
+    if p.is_symlink():  # replace the file the link names, and keep the link
+        p = p.resolve()
     fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".part", dir=p.parent)
     os.close(fd)
     umask = os.umask(0)

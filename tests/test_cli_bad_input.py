@@ -313,6 +313,8 @@ CASES = [
      r"declares a `crs`", (NEW,)),
     ("refine: unknown role", "refine {qb} --gcps {gcps_role} --out " + NEW, 2, r"role must be .*'control'",
      (NEW,)),
+    ("triangulate: a folder for the block file", "triangulate {dir} --out " + NEW, 2,
+     r"bad_input\d*: cannot read: Is a directory$", (NEW,)),
     ("triangulate: not JSON", "triangulate {block_text} --out " + NEW, 2, r"block_text\.json: not JSON", (NEW,)),
     ("triangulate: singular GCP covariance", "triangulate {block_singular} --out " + NEW, 2,
      r"points\[\d+\]: point '{block_gcp_id}' \(gcp\): `cov_enu_m2` is singular", (NEW,)),
@@ -500,3 +502,14 @@ def test_outputs_get_the_usual_file_mode(tmp_path):
     umask = os.umask(0)
     os.umask(umask)
     assert (tmp_path / "x.csv").stat().st_mode & 0o777 == 0o666 & ~umask
+
+
+def test_overwrite_keeps_a_symlink(tmp_path):
+    """--overwrite through a symbolic link replaces the file it names and keeps the link."""
+    target = tmp_path / "real.csv"
+    target.write_text("old\n")
+    link = tmp_path / "link.csv"
+    link.symlink_to(target)
+    assert main(["rpc", "project", str(PLEIADES), "--lon-deg", "5.5", "--lat-deg", "43.25", "--h-m", "100",
+                 "--out", str(link), "--overwrite"]) == 0
+    assert link.is_symlink() and target.read_text().startswith("lon_deg")

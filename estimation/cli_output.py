@@ -220,6 +220,8 @@ def staged_folder(out, *, overwrite: bool = False, inputs=(), option: str = "--o
         ``out`` is a file; ``out`` is not empty and not ``overwrite``; a file would
         replace one of ``inputs``; the folder cannot be created.
     """
+    if not str(out).strip():
+        raise CLIError(f"{option} is empty: name the output folder")
     o = Path(out)
     if o.exists() and not o.is_dir():
         raise CLIError(f"{option} {out}: is a file, not a folder")

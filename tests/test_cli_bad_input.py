@@ -313,6 +313,7 @@ CASES = [
      r"declares a `crs`", (NEW,)),
     ("refine: unknown role", "refine {qb} --gcps {gcps_role} --out " + NEW, 2, r"role must be .*'control'",
      (NEW,)),
+    ("triangulate: --out empty", "triangulate {block} --out=", 2, r"--out is empty: name the output folder", ()),
     ("triangulate: a folder for the block file", "triangulate {dir} --out " + NEW, 2,
      r"bad_input\d*: cannot read: Is a directory$", (NEW,)),
     ("triangulate: not JSON", "triangulate {block_text} --out " + NEW, 2, r"block_text\.json: not JSON", (NEW,)),

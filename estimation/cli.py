@@ -921,7 +921,7 @@ def _cmd_refine(args) -> int:
     final = Path(args.out)
     stems = unique_names(_model_stem(f) for f in args.rpc)
     said = _Said()
-    with staged_folder(final, overwrite=args.overwrite, inputs=[*args.rpc, args.gcps]) as out:
+    with staged_folder(args.out, overwrite=args.overwrite, inputs=[*args.rpc, args.gcps]) as out:
         rc = _refine_into(args, models, pts, obs, datums, sigma_source, stems, out, final, said)
     said.emit()  # after the folder is in place: a closed standard output cannot lose it
     return rc
@@ -1219,7 +1219,7 @@ def _cmd_triangulate(args) -> int:
     say(f"{args.block}: {len(block.images)} images, {len(block.points.ids)} points, "
         f"{block.observations.point.size} observations")
     said = _Said()
-    with staged_folder(final, overwrite=args.overwrite, inputs=inputs) as out:
+    with staged_folder(args.out, overwrite=args.overwrite, inputs=inputs) as out:
         try:
             r = triangulate(block, robust=None if args.robust == "none" else args.robust,
                             snooping_alpha=None if args.no_snooping else args.alpha,

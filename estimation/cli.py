@@ -1571,7 +1571,7 @@ _probability = _float_in(0.0, 1.0, "between 0 and 1", open_lo=True, open_hi=True
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="sensorgraph",
         description="Photogrammetric adjustment with honest uncertainty. Units: degrees (WGS84), "
         "metres above the WGS84 ellipsoid, pixels with (0, 0) the centre of the top-left pixel.",
@@ -1761,7 +1761,29 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("name", nargs="?", help="study name")
     a.add_argument("study_args", nargs=argparse.REMAINDER, help="options for the study")
     a.set_defaults(func=_cmd_study)
+    _global_flags_everywhere(p)
     return p
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line usage error (the option and what is wrong, then where the help is)."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _global_flags_everywhere(parser) -> None:
+    """--quiet and --debug after the subcommand too (``sensorgraph triangulate B --quiet``): added to
+    every subparser with no default of their own, so the top-level default stands when absent."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sp in action.choices.values():
+                names = {o for a in sp._actions for o in a.option_strings}
+                for flag, help_ in (("--quiet", "no progress lines on standard error"),
+                                    ("--debug", "show the traceback of an internal error")):
+                    if flag not in names:
+                        sp.add_argument(flag, action="store_true", default=argparse.SUPPRESS, help=help_)
+                _global_flags_everywhere(sp)
 
 
 def main(argv: list[str] | None = None) -> int:

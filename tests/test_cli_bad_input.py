@@ -373,7 +373,9 @@ def test_bad_input(case, files, capsys):
     assert "Traceback" not in err and "internal error" not in err, err
     if pattern is not None:
         msg = [ln for ln in err.splitlines() if ln.startswith("sensorgraph") and "error" in ln or "failed:" in ln]
-        assert len(msg) == 1, err  # one message line (argparse adds its usage line above it)
+        assert len(msg) == 1, err
+        if status == 2:  # bad input: that line is all it says (no usage block, no progress)
+            assert len([ln for ln in err.splitlines() if not re.match(r"sensorgraph: \[\s*[\d.]+ s\]", ln)]) == 1, err
         assert re.search(pattern.format(**fill), msg[0]), (pattern, msg[0])
     for a in absent:
         assert not Path(a.format(**fill)).exists(), a

@@ -123,6 +123,10 @@ def _cmd_info(args) -> int:
           f"{' (DLT)' if m.is_dlt else ''}")
     print(f"centre          lon {lon0:.8f} deg, lat {lat0:.8f} deg, h {m.height_off:.2f} m (WGS84 ellipsoid)")
     print(f"ground box      lon ±{abs(m.long_scale):.6f} deg, lat ±{abs(m.lat_scale):.6f} deg, h ±{abs(m.height_scale):.2f} m")
+    negative = [n.upper() for n in ("long_scale", "lat_scale", "height_scale", "samp_scale", "line_scale")
+                if getattr(m, n) < 0]
+    if negative:
+        print(f"negative scales {', '.join(negative)}: valid, but unusual (the axis runs backwards)")
     print(f"image box       col {m.samp_off:.3f} ±{abs(m.samp_scale):.3f} px, row {m.line_off:.3f} ±{abs(m.line_scale):.3f} px "
           "((0, 0) = centre of the top-left pixel)")
     print(f"err_bias/rand   {m.err_bias} / {m.err_rand} m")

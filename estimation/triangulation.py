@@ -113,7 +113,7 @@ import gtsam
 import numpy as np
 
 from factors import LocalFrame, compensation_indices, enu_rotation
-from factors.sensors import SENSOR_KINDS, Sensor, make_sensor, partial_sigmas, sensor_class
+from factors.sensors import PROJECTION_STATUS, SENSOR_KINDS, Sensor, make_sensor, partial_sigmas, sensor_class
 
 from .blunders import (
     REJECTION_SCHEMES,
@@ -1069,8 +1069,9 @@ class _Problem:
         pr = self._projection(m, values, P, idx, want)
         bad = pr.status != 0
         if bad.any():
-            raise _ProjectionFailure(f"image {self.images[m].id!r}: {int(bad.sum())} point(s) not imaged "
-                                     f"(status {sorted(set(pr.status[bad].tolist()))})", idx[bad])
+            why = ", ".join(PROJECTION_STATUS.get(c, f"status {c}") for c in sorted(set(pr.status[bad].tolist())))
+            raise _ProjectionFailure(f"image {self.images[m].id!r}: {int(bad.sum())} point(s) not imaged ({why})",
+                                     idx[bad])
         res = pr.pixels - self.meas[idx]
         if not want:
             return res, None

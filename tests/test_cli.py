@@ -566,3 +566,15 @@ def test_intersect_a_posteriori_sigmas(tmp_path):
     ratio = [float(a["sigma_u_post_m"]) / float(b["sigma_u_m"]) for a, b in zip(stated1, true05)]
     assert abs(np.median(ratio) - 1.0) < 0.1, np.median(ratio)
     assert float(stated1[0]["sigma_u_m"]) > 1.8 * float(true05[0]["sigma_u_m"])
+
+
+def test_info_says_when_a_scale_is_negative(tmp_path, capsys):
+    src = rpc_path("gdal_ikonos_hobart_rpc.txt").read_text().splitlines()
+    f = tmp_path / "neg_rpc.txt"
+    f.write_text("\n".join(ln.replace("HEIGHT_SCALE: +", "HEIGHT_SCALE: -") if ln.startswith("HEIGHT_SCALE")
+                           else ln for ln in src) + "\n")
+    assert read_rpc(f).height_scale < 0
+    assert main(["rpc", "info", str(f)]) == 0
+    assert "negative scales HEIGHT_SCALE" in capsys.readouterr().out
+    assert main(["rpc", "info", str(rpc_path("gdal_ikonos_hobart_rpc.txt"))]) == 0
+    assert "negative" not in capsys.readouterr().out

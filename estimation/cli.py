@@ -264,6 +264,15 @@ def _cmd_localize(args) -> int:
             w.writerow(([ids[k + 1]] if ids else []) + [repr(float(x)) for x in (
                 col[k], row[k], h[k], r.lon_deg[k], r.lat_deg[k], float(r.converged[k]), r.residual_px[k])]
                 + [int(r.status[k]), LOCALIZE_STATUS[int(r.status[k])].replace(" (see `domain_margin`)", "")])
+    ok = r.status == 0
+    u = np.column_stack([(r.lon_deg - m.long_off) / m.long_scale, (r.lat_deg - m.lat_off) / m.lat_scale,
+                         (h - m.height_off) / m.height_scale])
+    far = np.flatnonzero(ok & (np.abs(u).max(axis=1) > DOMAIN_LIMIT))
+    if far.size:
+        where = ", ".join(str(i + (2 if args.csv else 1)) for i in far[:10])
+        print(f"sensorgraph: warning: {far.size} localised point(s) lie outside the RPC's ground box or height "
+              f"range (more than {DOMAIN_LIMIT} half-widths from its centre): an extrapolation of the polynomials; "
+              f"input {'lines' if args.csv else 'points'} {where}{' ...' if far.size > 10 else ''}", file=sys.stderr)
     if not (r.status == 0).all():
         bad = np.flatnonzero(r.status != 0)
         codes, counts = np.unique(r.status[bad], return_counts=True)
@@ -274,7 +283,7 @@ def _cmd_localize(args) -> int:
               f"{'lines' if args.csv else 'points'} {rows}{' ...' if bad.size > 10 else ''} (columns status, "
               "message)", file=sys.stderr)
         return 1
-    return 0
+    return 1 if far.size else 0
 
 
 def _cmd_convert(args) -> int:
@@ -636,6 +645,10 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
                     if cr is not None:
                         obs[k] = cr
             s = None
+            given = [c for c in ("sigma_e_m", "sigma_n_m", "sigma_u_m") if c in reader.fieldnames]
+            if given and len(given) < 3:
+                raise CLIError(f"{path}: line 1: column(s) {', '.join(given)} without the others: give sigma_e_m, "
+                               "sigma_n_m and sigma_u_m together (metres)")
             if rec.get("sigma_e_m") not in (None, ""):
                 try:
                     s = [float(rec[c]) for c in ("sigma_e_m", "sigma_n_m", "sigma_u_m")]
@@ -764,10 +777,11 @@ def _crs_to_wgs84(transformer, xyh, path, ids):
     x, y, h = xyh.T
     lon, lat = transformer.transform(x, y)
     lon, lat = np.asarray(lon, float), np.asarray(lat, float)
-    bad = np.flatnonzero(~(np.isfinite(lon) & np.isfinite(lat)))
+    bad = np.flatnonzero(~(np.isfinite(lon) & np.isfinite(lat) & (np.abs(lat) <= 90.0) & (np.abs(lon) <= 360.0)))
     if bad.size:
-        raise CLIError(f"{path}: point {ids[bad[0]]!r}: x {x[bad[0]]:.10g}, y {y[bad[0]]:.10g} cannot be "
-                       "transformed to WGS84 (outside the CRS's area?)")
+        raise CLIError(f"{path}: point {ids[bad[0]]!r}: x {x[bad[0]]:.10g}, y {y[bad[0]]:.10g} do not transform to "
+                       "a place on the globe (outside the CRS's area, or coordinates in other units than the "
+                       "CRS's?)")
     J = np.zeros((len(x), 2, 2))
     for j, (dx, dy) in enumerate(((1.0, 0.0), (0.0, 1.0))):
         lo, la = transformer.transform(x + dx, y + dy)
@@ -1037,6 +1051,10 @@ def _refine_into(args, models, pts, obs, datums, sigma_source, stems, out, final
             check = r.check
     except (ValueError, RankDeficiencyError) as exc:
         raise CLIError(str(exc)) from exc
+    n_check = int((pts.role == "check").sum())
+    if check is None and n_check:
+        warnings.append(f"{n_check} check point(s) not evaluated: a check point needs measurements in two or more "
+                        "images to be intersected")
     if check is not None:
         report["check_points"] = {
             "n": len(check.ids), "rmse_enu_m": check.rmse_enu_m.tolist(), "ce90_m": check.ce90_m,
@@ -1172,6 +1190,9 @@ def _cmd_fit_rpc(args) -> int:
                     grid=args.grid, method=args.method, regularization=args.regularization)
     except (ValueError, RankDeficiencyError) as exc:
         raise CLIError(str(exc)) from exc
+    except RuntimeError as exc:  # the model cannot be inverted over its own image (a pole, degenerate terms)
+        raise CommandFailed(f"{args.file}: the model cannot be localised over its own image box, so no grid of "
+                            f"control points can be made ({str(exc).splitlines()[0][:200]}); nothing written") from exc
     from factors import to_gdal_metadata, write_rpb, write_rpc_txt
 
     with atomic_path(args.out) as tmp:
@@ -1518,7 +1539,7 @@ _CLI_WORDS = {"`n_layers`": "--layers", "`snooping_alpha`": "--alpha", "`min_ang
               "`regularization`": "--regularization", "`tol_px`": "--tol-px", "`den_tol`": "the denominator tolerance",
               "`rank_rtol`": "the rank tolerance", " (see `domain_margin`)": "",
               "`lat_off`": "LAT_OFF", "`long_off`": "LONG_OFF", "`line_den_coeff`": "LINE_DEN_COEFF",
-              "`samp_den_coeff`": "SAMP_DEN_COEFF"}
+              "`samp_den_coeff`": "SAMP_DEN_COEFF", "variance_components='test'": "--variance-components test"}
 
 
 def _cli_words(msg: str) -> str:

@@ -624,6 +624,8 @@ def _evaluate_check_points(models, points, obs, lin, n_params, cov_params, max_i
     idx = idx[ok]
     lon, lat, h = init.lon_deg[ok].copy(), init.lat_deg[ok].copy(), init.h_m[ok].copy()
     n = idx.size
+    if n == 0:  # none is seen in two images: none can be intersected (the caller says so)
+        return None
     pos = {p: j for j, p in enumerate(idx)}
     o = obs.subset(np.array([p in pos for p in obs.point]))
     j_of = np.array([pos[p] for p in o.point], int)

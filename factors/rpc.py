@@ -479,6 +479,9 @@ class RPCModel:
             if not np.any(getattr(self, name) != 0.0):
                 raise ValueError(f"`{name}` is all zero: the RPC has no denominator (a DLT or polynomial model has "
                                  "a constant 1)")
+            if getattr(self, name)[0] == 0.0:
+                raise ValueError(f"`{name}` has a constant term of 0: the denominator vanishes at the model's "
+                                 "centre (RPC00B denominators have a constant 1)")
         for name in ("err_bias", "err_rand"):
             v = getattr(self, name)
             if v is not None:

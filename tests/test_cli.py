@@ -578,3 +578,13 @@ def test_info_says_when_a_scale_is_negative(tmp_path, capsys):
     assert "negative scales HEIGHT_SCALE" in capsys.readouterr().out
     assert main(["rpc", "info", str(rpc_path("gdal_ikonos_hobart_rpc.txt"))]) == 0
     assert "negative" not in capsys.readouterr().out
+
+
+def test_localize_flags_an_extrapolation(capsys):
+    """A height far above the model's range: the point is localised (the polynomials give a value)
+    but flagged (warning, exit 1), as rpc project flags points outside the ground box."""
+    m = read_rpc(RPC)
+    h = m.height_off + 5 * abs(m.height_scale)
+    assert main(["rpc", "localize", RPC, "--col-px", "18000", "--row-px", "18000", "--h-m", repr(h)]) == 1
+    assert "outside the RPC's ground box or height range" in capsys.readouterr().err
+    assert main(["rpc", "localize", RPC, "--col-px", "18000", "--row-px", "18000", "--h-m", "300"]) == 0

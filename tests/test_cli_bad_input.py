@@ -49,6 +49,11 @@ def files(tmp_path_factory):
     f["zden"] = d / "zden_rpc.txt"
     f["zden"].write_text("\n".join(ln.split(":")[0] + ": 0" if ln.startswith("LINE_DEN_COEFF") else ln
                                    for ln in text.splitlines()))
+    f["den0"] = d / "den0_rpc.txt"
+    f["den0"].write_text("\n".join("SAMP_DEN_COEFF_1: 0" if ln.startswith("SAMP_DEN_COEFF_1:") else ln
+                                   for ln in text.splitlines()))
+    f["sig_e_only"] = d / "sig_e_only.csv"
+    f["sig_e_only"].write_text("id,lon_deg,lat_deg,h_m,sigma_e_m,col_px,row_px\ng,1,2,3,0.3,10,20\n")
     f["bigoff"] = d / "bigoff_rpc.txt"
     f["bigoff"].write_text("\n".join("SAMP_OFF: 1e308" if ln.startswith("SAMP_OFF") else ln for ln in text.splitlines()))
     from studies.make_example_block import OUT as EXAMPLE
@@ -141,6 +146,9 @@ def files(tmp_path_factory):
                      + ",".join(f"{px[k][0]!r},{px[k][1]!r}" for k in range(3)))
     f["tri_gcps"] = d / "tri_gcps.csv"
     f["tri_gcps"].write_text("\n".join(lines) + "\n")
+    f["tri_gcps_m"] = d / "tri_gcps_m.csv"  # x, y in metres (UTM-like numbers) declared as EPSG:4326 degrees
+    f["tri_gcps_m"].write_text("\n".join(["id,x,y,h_m,col_px_0,row_px_0,col_px_1,row_px_1,col_px_2,row_px_2"]
+                                         + [f"g{i},703173.4,4790459.3,100,1,2,3,4,5,6" for i in range(3)]) + "\n")
     f["tri"] = " ".join(str(t) for t in tri)
     f["tri_wrong"] = " ".join(str(t) for t in (tri[2], tri[0], tri[1]))
     gj = json.loads(QB_GCPS.read_text())
@@ -211,6 +219,12 @@ CASES = [
     ("info: SAMP_OFF 1e308", "rpc info {bigoff}", 2, r"`samp_off` must be a number of pixels below 1e8", ()),
     ("triangulate: an orbit inside the Earth", "triangulate {example} --out " + NEW, 2,
      r"images\[2\]: `model` 'spot\.orbit\.json': .*perigee inside the Earth", (NEW,)),
+    ("info: a denominator without its constant", "rpc info {den0}", 2, r"SAMP_DEN_COEFF has a constant term of 0",
+     ()),
+    ("refine: one sigma column of three", "refine {qb} --gcps {sig_e_only} --out " + NEW, 2,
+     r"sig_e_only\.csv: line 1: column\(s\) sigma_e_m without the others", (NEW,)),
+    ("refine: --crs in degrees given metres", "refine {tri} --gcps {tri_gcps_m} --crs EPSG:4326 --out " + NEW, 2,
+     r"do not transform to a place on the globe", (NEW,)),
     ("check: --grid 0", "rpc check {rpc} --grid 0", 2, r"--grid: must be >= 2", ()),
     ("check: --tol-px 0", "rpc check {rpc} --tol-px 0", 2, r"--tol-px: must be in 1e-10..1 pixels", ()),
     ("check: --layers -1", "rpc check {rpc} --layers -1", 2, r"--layers: must be >= 1", ()),
@@ -516,3 +530,26 @@ def test_overwrite_keeps_a_symlink(tmp_path):
     assert main(["rpc", "project", str(PLEIADES), "--lon-deg", "5.5", "--lat-deg", "43.25", "--h-m", "100",
                  "--out", str(link), "--overwrite"]) == 0
     assert link.is_symlink() and target.read_text().startswith("lon_deg")
+
+
+def test_fit_rpc_of_a_model_with_a_pole_fails_cleanly(files, tmp_path, capsys):
+    """An RPC whose denominator has a pole inside its image: fit-rpc cannot build its grid; exit 1,
+    one 'failed' line, nothing written."""
+    text = (PLEIADES.parent / "gdal_ikonos_hobart_rpc.txt").read_text().splitlines()
+    f = tmp_path / "pole_rpc.txt"
+    f.write_text("\n".join("LINE_DEN_COEFF_2: +2.5" if ln.startswith("LINE_DEN_COEFF_2:") else ln for ln in text))
+    out = tmp_path / "fit_rpc.txt"
+    rc = main(["fit-rpc", str(f), str(out)])
+    err = capsys.readouterr().err
+    assert rc == 1 and "failed: " in err and "internal error" not in err and not out.exists(), err
+
+
+def test_single_image_refine_with_check_points(files, capsys, tmp_path):
+    """One image with a check point (it cannot be intersected): refine runs and says the check point
+    was not evaluated (it used to fail with a numpy reduction error)."""
+    gj = json.loads(QB_GCPS.read_text())
+    gj["features"][0]["properties"]["role"] = "check"
+    g = tmp_path / "g.geojson"
+    g.write_text(json.dumps(gj))
+    assert main(["refine", str(files["qb"]), "--gcps", str(g), "--out", str(tmp_path / "o")]) == 0
+    assert "1 check point(s) not evaluated" in capsys.readouterr().err

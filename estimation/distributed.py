@@ -509,11 +509,13 @@ def _collect(futures: dict, progress):
     for done, fut in enumerate(as_completed(list(futures)), start=1):
         k = futures[fut]
         try:
-            if fut.status == "finished":
-                values[k] = fut.result()
-            else:
+            if fut.status == "error":
                 exc, tb = fut.exception(), fut.traceback()
                 errors[k] = (repr(exc), "".join(_traceback.format_tb(tb)) if tb is not None else "")
+            else:
+                # finished, or finished and then lost with a killed worker: the scheduler recomputes a lost
+                # result, and result() waits for it (reading the status alone reported such a chunk as failed)
+                values[k] = fut.result()
         except Exception as e:  # noqa: BLE001 -- a cancelled future, or its result lost: reported for the chunk
             errors[k] = (repr(e), _traceback.format_exc())
         fut.release()

@@ -330,12 +330,7 @@ def _read_measurements(path: str, n_images: int):
         pairs: set[tuple[int, int]] = set()
         for rec in reader:
             ln = reader.line_num
-            try:
-                m = int(rec["image"])
-            except (TypeError, ValueError):
-                raise CLIError(f"{path}: line {ln}: field `image`: not an integer: {rec['image']!r}") from None
-            if not 0 <= m < n_images:
-                raise CLIError(f"{path}: line {ln}: field `image`: {m} is not in 0..{n_images - 1} (one per --rpc)")
+            m = _image_index(path, ln, rec, n_images)
             vals = []
             for name in ("col_px", "row_px") + (("sigma_px",) if has_sigma else ()):
                 try:
@@ -740,14 +735,21 @@ def _pixel_pair(path, ln, rec, cn, rn, pid):
     return cr
 
 
-def _long_measurement(path, ln, rec, n_images):
-    """(image, (col, row)) of one row of a long-layout GCP CSV; errors name the line and field."""
+def _image_index(path, ln, rec, n_images) -> int:
+    """A long-layout CSV row's 0-based ``image`` (into the RPC files, in command-line order)."""
     try:
         k = int(rec["image"])
     except (TypeError, ValueError):
         raise CLIError(f"{path}: line {ln}: field `image`: not an integer: {rec['image']!r}") from None
     if not 0 <= k < n_images:
-        raise CLIError(f"{path}: line {ln}: field `image`: {k} is not in 0..{n_images - 1} (one per RPC file)")
+        raise CLIError(f"{path}: line {ln}: field `image`: {k} is not in 0..{n_images - 1} (one per RPC file, in "
+                       "command-line order)")
+    return k
+
+
+def _long_measurement(path, ln, rec, n_images):
+    """(image, (col, row)) of one row of a long-layout GCP CSV; errors name the line and field."""
+    k = _image_index(path, ln, rec, n_images)
     try:
         cr = (float(rec["col_px"]), float(rec["row_px"]))
     except (TypeError, ValueError):

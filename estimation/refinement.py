@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import gtsam
 import numpy as np
@@ -503,6 +504,11 @@ class _LinearizedBlock:
     factor_point: np.ndarray
     cov: np.ndarray
 
+    @cached_property
+    def information(self) -> np.ndarray:
+        """The corrections' information (inverse of ``cov``), once for all deletions."""
+        return np.linalg.inv(self.cov)
+
     def _deletion(self, i: int):
         """Point ``i``'s factors linearised at the solution, and the corrections' step and
         covariance had they been left out: (delta (M k,), C_rest (M k, M k), obs rows'
@@ -543,7 +549,7 @@ class _LinearizedBlock:
             Hxx, Hax, gx = B.T @ B + Lp.T @ Lp, A.T @ B, B.T @ e + Lp.T @ ep
             Naa = Naa - Hax @ np.linalg.solve(Hxx, Hax.T)
             ga = ga - Hax @ np.linalg.solve(Hxx, gx)
-        N_rest = np.linalg.inv(self.cov) - Naa
+        N_rest = self.information - Naa
         N_rest = 0.5 * (N_rest + N_rest.T)
         ev = np.linalg.eigvalsh(N_rest)
         if not ev[0] > 1e-10 * ev[-1]:

@@ -67,7 +67,7 @@ def _read_columns(path: str, names: tuple[str, ...], ids: list | None = None) ->
     With a list ``ids``, the first of `ID_COLUMNS` the file has is appended to it (its name
     first), row by row."""
     with text_stream(path) as f:
-        reader = StrictDictReader(f, path)
+        reader = StrictDictReader(f, path, known=(*names, *ID_COLUMNS))
         if reader.fieldnames is None:
             raise CLIError(f"{path}: empty file, expected a header with {', '.join(names)}")
         missing = [n for n in names if n not in reader.fieldnames]
@@ -312,7 +312,7 @@ def _read_measurements(path: str, n_images: int):
     `refine` (``point_id, col_px_0, row_px_0, col_px_1, ...``) is read too."""
     need = ("point_id", "image", "col_px", "row_px")
     with text_stream(path) as f:
-        reader = StrictDictReader(f, path)
+        reader = StrictDictReader(f, path, known=(*need, "sigma_px", *_wide_columns(n_images)))
         if reader.fieldnames is None:
             raise CLIError(f"{path}: empty file, expected a header with {', '.join(need)}[, sigma_px]")
         wide = [n for n in reader.fieldnames if n.startswith(("col_px_", "row_px_"))]
@@ -559,7 +559,9 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
         try:
             doc = json.loads(text)
             feats = doc["features"]
-        except (ValueError, KeyError, TypeError) as exc:
+            if doc.get("type") != "FeatureCollection" or not isinstance(feats, list):
+                raise ValueError(f"its type is {doc.get('type')!r}")
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:
             raise CLIError(f"{path}: not a GeoJSON FeatureCollection ({exc})") from exc
         crs_member = doc.get("crs") if isinstance(doc, dict) else None
         if crs_member is not None and "CRS84" not in json.dumps(crs_member) and "4326" not in json.dumps(crs_member):
@@ -569,12 +571,14 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
         for n, f in enumerate(feats):
             where = f"{path}: feature {n}"
             try:
+                if f.get("type") != "Feature" or f["geometry"].get("type") != "Point":
+                    raise ValueError
                 coords = f["geometry"]["coordinates"]
-                if len(coords) != 3:
+                if len(coords) != 3 or not all(_is_number(x) for x in coords):
                     raise ValueError
                 lon, lat, h = (float(x) for x in coords)
-            except (KeyError, TypeError, ValueError):
-                raise CLIError(f"{where}: geometry must be a Point with [lon, lat, h]") from None
+            except (KeyError, TypeError, ValueError, AttributeError):
+                raise CLIError(f"{where}: must be a Feature whose geometry is a Point with [lon, lat, h]") from None
             pr = f.get("properties") or {}
             if "ji" in pr and "images" in pr:
                 raise CLIError(f"{where}: properties give both `ji` and `images`: give one")
@@ -582,7 +586,8 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
             if not imgs:
                 raise CLIError(f"{where}: properties need `ji` = [col, row] or `images`")
             try:
-                if not isinstance(imgs, dict) or any(len(v) != 2 for v in imgs.values()):
+                if not isinstance(imgs, dict) or any(len(v) != 2 or not all(_is_number(x) for x in v)
+                                                     for v in imgs.values()):
                     raise ValueError
                 obs = {int(k): (float(v[0]), float(v[1])) for k, v in imgs.items()}
             except (TypeError, ValueError, IndexError):
@@ -595,7 +600,9 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
             role.append(pr.get("role", "gcp"))
             meas.append(obs)
     else:
-        reader = StrictDictReader(text.splitlines(), path)
+        reader = StrictDictReader(text.splitlines(), path, known=(
+            "id", *xy, "h_m", "sigma_e_m", "sigma_n_m", "sigma_u_m", "role", "datum", "sigma_px", "image", "col_px",
+            "row_px", *_wide_columns(n_images)))
         if reader.fieldnames is None:
             raise CLIError(f"{path}: empty file")
         need = ("id", *xy, "h_m")
@@ -679,6 +686,8 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
     cov = np.zeros((n, 3, 3))
     for i, s in enumerate(sig):
         if s is not None:
+            if not (isinstance(s, (list, tuple)) and len(s) == 3 and all(_is_number(x) for x in s)):
+                raise CLIError(f"{path}: point {ids[i]!r}: sigmas must be 3 positive metres, got {s!r}")
             s = np.asarray(s, float)
             if s.shape != (3,) or not np.all(s > 0):
                 raise CLIError(f"{path}: point {ids[i]!r}: sigmas must be 3 positive metres")
@@ -790,6 +799,16 @@ def _crs_to_wgs84(transformer, xyh, path, ids):
         for i in range(len(x)):
             J[i, :, j] = LocalFrame(lon[i], lat[i], h[i]).geodetic2enu(lo[i], la[i], h[i])[:2]
     return np.column_stack([lon, lat, h]), J
+
+
+def _is_number(x) -> bool:
+    """A JSON number (not a boolean, string or null)."""
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _wide_columns(n_images: int) -> list[str]:
+    """The measurement columns of the one-row-per-point layout: col_px_k, row_px_k per image."""
+    return [f"{c}_px_{k}" for k in range(n_images) for c in ("col", "row")]
 
 
 def _check_measurement_columns(path, fieldnames, n_images) -> None:

@@ -28,13 +28,14 @@ import io
 import json
 import math
 import os
+import re
 import shutil
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["SIGMA_PX_RANGE", "sigma_px_ok", "StrictDictReader", "CLIError", "CommandFailed", "atomic_file", "atomic_path", "json_text", "output_file", "same_file",
+__all__ = ["SIGMA_PX_RANGE", "sigma_px_ok", "StrictDictReader", "check_misspelt_columns", "CLIError", "CommandFailed", "atomic_file", "atomic_path", "json_text", "output_file", "same_file",
            "staged_folder", "text_stream", "unique_names"]
 
 
@@ -90,10 +91,14 @@ class StrictDictReader(csv.DictReader):
     CLIError
         A header naming a column twice (the plain reader keeps the last); a row with more
         fields than the header (the plain reader drops them: a decimal comma shifts every
-        value) or fewer (a missing value), naming the line and the counts.
+        value) or fewer (a missing value), naming the line and the counts; with ``known``, a
+        column that is not read but looks like one that is (``sigma_pix``, ``Col_px``: a
+        misspelt optional column would otherwise be ignored without a word).
+
+    Other columns the command does not read (notes, names) are allowed.
     """
 
-    def __init__(self, f, path):
+    def __init__(self, f, path, known=None):
         super().__init__(f)
         self.path = path
         names = self.fieldnames
@@ -103,6 +108,8 @@ class StrictDictReader(csv.DictReader):
                 if n in seen:
                     raise CLIError(f"{path}: line 1: column `{n}` is named twice in the header")
                 seen.add(n)
+            if known is not None:
+                check_misspelt_columns(path, names, known)
 
     def __next__(self):
         rec = super().__next__()
@@ -111,6 +118,34 @@ class StrictDictReader(csv.DictReader):
             raise CLIError(f"{self.path}: line {self.line_num}: {n} field(s), the header has {len(self.fieldnames)} "
                            "(a decimal comma, a missing or an extra value?)")
         return rec
+
+
+def check_misspelt_columns(path, fieldnames, known) -> None:
+    """Refuse a header column that is not among ``known`` but close to one of them.
+
+    Close: the same name but for case, spaces or dashes, or a `difflib` ratio of at least
+    0.8 to a known column the header does not have (``sigma_pix`` for ``sigma_px``,
+    ``col_px1`` for ``col_px_1``).
+    """
+    import difflib
+
+    known = list(dict.fromkeys(known))
+    have = set(fieldnames)
+    absent = [k for k in known if k not in have]
+
+    def canon(s):
+        return re.sub(r"[\s\-_]+", "_", s.strip().lower())
+
+    for n in fieldnames:
+        if n is None or n in known or re.fullmatch(r"(col|row|sigma)_px_[0-9]+", n):
+            continue  # a numbered column of an image that was not given: its reader says so
+        same = [k for k in absent if canon(k) == canon(n)]
+        near = same or difflib.get_close_matches(n, absent, n=1, cutoff=0.8)
+        if near:
+            plain = [k for k in known if not re.search(r"_[0-9]+$", k)]
+            numbered = sorted({re.sub(r"_[0-9]+$", "_k", k) for k in known if re.search(r"_[0-9]+$", k)})
+            raise CLIError(f"{path}: line 1: column `{n}` is not read; did you mean `{near[0]}`? (columns read: "
+                           f"{', '.join(plain + numbered)})")
 
 
 def same_file(a, b) -> bool:

@@ -45,7 +45,7 @@ def read_pixels(path: str):
     """
     need = ("point_id", "col_px", "row_px")
     with text_stream(path) as f:
-        reader = StrictDictReader(f, path)
+        reader = StrictDictReader(f, path, known=(*need, "sigma_px"))
         if reader.fieldnames is None:
             raise CLIError(f"{path}: empty file, expected a header with {', '.join(need)}[, sigma_px]")
         if "image" in reader.fieldnames or any(n.startswith("col_px_") for n in reader.fieldnames):

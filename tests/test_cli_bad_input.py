@@ -159,6 +159,22 @@ def files(tmp_path_factory):
     gj["crs"] = {"type": "name", "properties": {"name": "urn:ogc:def:crs:EPSG::32735"}}
     f["gj_crs"] = d / "gj_crs.geojson"
     f["gj_crs"].write_text(json.dumps(gj))
+    f["gcps_sigpix"] = d / "gcps_sigpix.csv"  # a misspelt optional column would be ignored
+    f["gcps_sigpix"].write_text("id,lon_deg,lat_deg,h_m,col_px_0,row_px_0,sigma_pix\n" + "".join(
+        f"{r[0]},{r[1]!r},{r[2]!r},{r[3]!r},{r[4]!r},{r[5]!r},0.3\n" for r in rows))
+    f["meas_case"] = d / "meas_case.csv"
+    f["meas_case"].write_text("point_id,image,col_px,row_px,Sigma_PX\np1,0,100,200,0.5\np1,1,110,190,0.5\n")
+    gj = json.loads(QB_GCPS.read_text())
+    gj["features"][0]["properties"]["ji"] = [True, False]
+    f["gj_bool"] = d / "gj_bool.geojson"
+    f["gj_bool"].write_text(json.dumps(gj))
+    f["gj_feature"] = d / "gj_feature.geojson"
+    f["gj_feature"].write_text(json.dumps(dict(json.loads(QB_GCPS.read_text())["features"][0],
+                                               features=[])))
+    gj = json.loads(QB_GCPS.read_text())
+    gj["features"][0]["properties"]["sigmas_enu_m"] = ["a", 1, 1]
+    f["gj_sig_text"] = d / "gj_sig_text.geojson"
+    f["gj_sig_text"].write_text(json.dumps(gj))
     f["full"] = d / "full_out"
     f["full"].mkdir()
     (f["full"] / "old.txt").write_text("an earlier result\n")
@@ -327,6 +343,16 @@ CASES = [
      r"declares a `crs`", (NEW,)),
     ("refine: unknown role", "refine {qb} --gcps {gcps_role} --out " + NEW, 2, r"role must be .*'control'",
      (NEW,)),
+    ("refine: a misspelt sigma_px column", "refine {qb} --gcps {gcps_sigpix} --out " + NEW, 2,
+     r"gcps_sigpix\.csv: line 1: column `sigma_pix` is not read; did you mean `sigma_px`\?", (NEW,)),
+    ("intersect: a sigma column in other case", "intersect --rpc {rpc} --rpc {rpc2} --csv {meas_case}", 2,
+     r"meas_case\.csv: line 1: column `Sigma_PX` is not read; did you mean `sigma_px`\?", ()),
+    ("refine: GeoJSON ji of booleans", "refine {qb} --gcps {gj_bool} --out " + NEW, 2,
+     r"gj_bool\.geojson: feature 0: image measurements must be \[col, row\]", (NEW,)),
+    ("refine: a GeoJSON Feature, not a collection", "refine {qb} --gcps {gj_feature} --out " + NEW, 2,
+     r"gj_feature\.geojson: not a GeoJSON FeatureCollection \(its type is 'Feature'\)", (NEW,)),
+    ("refine: GeoJSON sigmas as text", "refine {qb} --gcps {gj_sig_text} --out " + NEW, 2,
+     r"gj_sig_text\.geojson: point .*: sigmas must be 3 positive metres", (NEW,)),
     ("triangulate: --out empty", "triangulate {block} --out=", 2, r"--out is empty: name the output folder", ()),
     ("triangulate: a folder for the block file", "triangulate {dir} --out " + NEW, 2,
      r"bad_input\d*: cannot read: Is a directory$", (NEW,)),

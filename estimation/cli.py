@@ -51,6 +51,7 @@ from .cli_output import (
     staged_folder,
     sigma_px_ok,
     SIGMA_PX_RANGE,
+    SIGMA_PX_WORDS,
     StrictDictReader,
     text_stream,
     unique_names,
@@ -338,7 +339,7 @@ def _read_measurements(path: str, n_images: int):
                 except (TypeError, ValueError):
                     raise CLIError(f"{path}: line {ln}: field `{name}`: not a number: {rec[name]!r}") from None
                 if not np.isfinite(x) or (name == "sigma_px" and not sigma_px_ok(x)):
-                    raise CLIError(f"{path}: line {ln}: field `{name}`: must be finite{' and > 0' if name == 'sigma_px' else ''}: {rec[name]!r}")
+                    raise CLIError(f"{path}: line {ln}: field `{name}`: must be {SIGMA_PX_WORDS if name == 'sigma_px' else 'finite'}: {rec[name]!r}")
                 vals.append(x)
             pid = _point_id(path, reader.line_num, rec, "point_id")
             i = ids.setdefault(pid, len(ids))
@@ -384,7 +385,7 @@ def _read_wide_measurements(path, reader, n_images):
             except (TypeError, ValueError):
                 sg = float("nan")
             if not sigma_px_ok(sg):
-                raise CLIError(f"{path}: line {ln}: field `sigma_px`: must be finite and > 0: {rec['sigma_px']!r}")
+                raise CLIError(f"{path}: line {ln}: field `sigma_px`: must be {SIGMA_PX_WORDS}: {rec['sigma_px']!r}")
         ids.append(pid)
         cols.append(c)
         rows.append(r)

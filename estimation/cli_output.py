@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["SIGMA_PX_RANGE", "sigma_px_ok", "StrictDictReader", "check_misspelt_columns", "CLIError", "CommandFailed", "atomic_file", "atomic_path", "json_text", "output_file", "same_file",
+__all__ = ["SIGMA_PX_RANGE", "SIGMA_PX_WORDS", "sigma_px_ok", "StrictDictReader", "check_misspelt_columns", "CLIError", "CommandFailed", "atomic_file", "atomic_path", "json_text", "output_file", "same_file",
            "staged_folder", "text_stream", "unique_names"]
 
 
@@ -48,6 +48,9 @@ class CommandFailed(Exception):
 
 
 SIGMA_PX_RANGE = (1e-6, 1e6)  # a measurement sigma outside this (pixels) is a typo, not a sigma
+
+
+SIGMA_PX_WORDS = f"a number of pixels in {SIGMA_PX_RANGE[0]:g}..{SIGMA_PX_RANGE[1]:g}"
 
 
 def sigma_px_ok(x) -> bool:

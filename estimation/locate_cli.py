@@ -30,7 +30,7 @@ import sys
 import numpy as np
 
 from .cli import _about, _load
-from .cli_output import CLIError, StrictDictReader, atomic_file, output_file, sigma_px_ok, text_stream
+from .cli_output import SIGMA_PX_WORDS, CLIError, StrictDictReader, atomic_file, output_file, sigma_px_ok, text_stream
 
 __all__ = ["add_locate_parser", "cmd_locate", "read_pixels", "write_points"]
 
@@ -73,8 +73,8 @@ def read_pixels(path: str):
                 except (TypeError, ValueError):
                     raise CLIError(f"{path}: line {ln}: field `{name}`: not a number: {rec[name]!r}") from None
                 if not np.isfinite(x) or (name == "sigma_px" and not sigma_px_ok(x)):
-                    raise CLIError(f"{path}: line {ln}: field `{name}`: must be finite"
-                                   f"{' and > 0' if name == 'sigma_px' else ''}: {rec[name]!r}")
+                    raise CLIError(f"{path}: line {ln}: field `{name}`: must be "
+                                   f"{SIGMA_PX_WORDS if name == 'sigma_px' else 'finite'}: {rec[name]!r}")
                 row.append(x)
             ids.append(pid)
             vals.append(row)

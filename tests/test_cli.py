@@ -135,7 +135,7 @@ def test_intersect_geojson(tmp_path):
         ("point_id,image,col_px,row_px\na,3,1,2\n", "line 2: field `image`: 3 is not in 0..2"),
         ("point_id,image,col_px,row_px\na,x,1,2\n", "line 2: field `image`: not an integer"),
         ("point_id,image,col_px,row_px\na,0,1,2\na,0,1,2\n", "line 3: point 'a' is measured twice in image 0"),
-        ("point_id,image,col_px,row_px,sigma_px\na,0,1,2,-1\n", "line 2: field `sigma_px`: must be finite and > 0"),
+        ("point_id,image,col_px,row_px,sigma_px\na,0,1,2,-1\n", "line 2: field `sigma_px`: must be a number of pixels in 1e-06..1e+06"),
     ],
 )
 def test_intersect_bad_measurements(tmp_path, capsys, content, message):

@@ -1083,7 +1083,9 @@ def _refine_into(args, models, pts, obs, datums, sigma_source, stems, out, final
             "le90_m": check.le90_m, "ce90_predicted_m": check.ce90_pred_m, "le90_predicted_m": check.le90_pred_m,
         }
         t = check.tests()  # with the points' correlations where the method gives them
-        flag = _check_flag(t.joint_nees_p_value if t.joint_nees_dof else t.mean_nees_p_value, len(check.ids))
+        flag = (_check_flag(t.joint_nees_p_value, len(check.ids), t.joint_nees, t.joint_nees_dof)
+                if t.joint_nees_dof else
+                _check_flag(t.mean_nees_p_value, len(check.ids), t.mean_nees * 3 * len(check.ids), 3 * len(check.ids)))
         if flag:
             warnings.append(flag)
         report["check_points"].update(
@@ -1299,20 +1301,30 @@ MIN_KEPT_FRACTION = 0.5  # an image (or the block) that keeps less of its observ
 CHECK_P_FLAG = 1e-6  # check points this unlikely under their covariances: a flagged result (exit 1)
 
 
-def _check_flag(p_value, n) -> str | None:
-    """The warning for check points that contradict their covariances, or None."""
-    if n and np.isfinite(p_value) and p_value < CHECK_P_FLAG:
-        return (f"check points disagree with their covariances (joint NEES p = {p_value:.2g} < {CHECK_P_FLAG:g}, "
-                f"{n} points): a check point's coordinates, datum or id are wrong, or the covariances are too "
-                "small; the numbers below are not confirmed by independent control")
-    return None
+def _check_flag(p_value, n, nees=None, dof=None) -> str | None:
+    """The warning for check points whose NEES contradicts their covariances, or None.
+
+    ``p_value`` is two-sided; with the ``nees`` and its ``dof``, a NEES far *below* its dof
+    (the check points fit much better than their covariances say) is a warning that the
+    covariances are pessimistic, not a flag: the coordinates are not suspect.
+    """
+    if not (n and np.isfinite(p_value) and p_value < CHECK_P_FLAG):
+        return None
+    if nees is not None and dof and np.isfinite(nees) and nees < dof:
+        return (f"check points fit far better than their covariances say (joint NEES {nees:.3g} for {dof} dof, "
+                f"p = {p_value:.2g}, {n} points): the reported covariances are pessimistic (measurement or "
+                "GCP sigmas too large?); --variance-components estimates them")
+    return (f"check points disagree with their covariances (joint NEES p = {p_value:.2g} < {CHECK_P_FLAG:g}, "
+            f"{n} points): a check point's coordinates, datum or id are wrong, or the covariances are too "
+            "small; the numbers below are not confirmed by independent control")
 
 
 def _block_result_warnings(r, block) -> list:
     """Warnings the command line adds to a block result: check points that contradict their
     covariances, GCPs whose every measurement was rejected (their coordinates are suspect)."""
     out = []
-    flag = _check_flag(r.check_nees_p_value, 0 if r.check is None else len(r.check.ids))
+    flag = _check_flag(r.check_nees_p_value, 0 if r.check is None else len(r.check.ids), r.check_nees_joint,
+                       r.check_nees_dof)
     if flag:
         out.append(flag)
     reweighted = any(c.applied for c in r.variance_components)

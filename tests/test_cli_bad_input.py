@@ -579,3 +579,26 @@ def test_single_image_refine_with_check_points(files, capsys, tmp_path):
     g.write_text(json.dumps(gj))
     assert main(["refine", str(files["qb"]), "--gcps", str(g), "--out", str(tmp_path / "o")]) == 0
     assert "1 check point(s) not evaluated" in capsys.readouterr().err
+
+
+def test_pessimistic_covariances_are_a_warning_not_a_flag(files, capsys, tmp_path):
+    """Check points that fit far better than their covariances (sigma_px 100x the simulated 0.5 px,
+    variance components off: with the default `test` they rescale it to the data's sigma):
+    the joint NEES is far below its dof, so refine warns that the covariances are pessimistic and
+    exits 0; the same points with the right sigma give no such warning. The NEES side is
+    re-derived here from report.json (chi-square lower tail), independent of the message."""
+    from scipy.stats import chi2
+
+    lines = files["tri_gcps"].read_text().splitlines()
+    rows = [lines[0] + ",role"] + [ln + (",check" if k < 3 else ",gcp") for k, ln in enumerate(lines[1:])]
+    g = tmp_path / "gc.csv"
+    g.write_text("\n".join(rows) + "\n")
+    tri = files["tri"].split()
+    assert main(["--quiet", "refine", *tri, "--gcps", str(g), "--sigma-px", "50", "--variance-components",
+                 "off", "--out", str(tmp_path / "p")]) == 0
+    err = capsys.readouterr().err
+    cp = json.loads((tmp_path / "p" / "report.json").read_text())["check_points"]
+    assert cp["joint_nees"] < cp["joint_nees_dof"] and chi2.cdf(cp["joint_nees"], cp["joint_nees_dof"]) < 1e-6
+    assert "check points fit far better than their covariances say" in err and "disagree" not in err
+    assert main(["--quiet", "refine", *tri, "--gcps", str(g), "--sigma-px", "0.5", "--out", str(tmp_path / "r")]) == 0
+    assert "check points" not in capsys.readouterr().err

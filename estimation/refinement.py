@@ -130,8 +130,10 @@ class BlockPoints:
 def point_covariance_problem(ids, role, C):
     """The first point whose ENU covariance (m^2) cannot be used, as (index, message), or None.
 
-    Unusable: not finite, not symmetric, not positive semi-definite, or (a GCP) singular but
-    not all zero (all zero means exact)."""
+    Unusable: not finite, not symmetric, not positive semi-definite, (a GCP) singular but
+    not all zero (all zero means exact), or (a GCP or check point) a sigma above
+    `MAX_CONTROL_SIGMA_M`: such a point does not control or check anything (a GCP with a
+    1000 km sigma is a tie point, and a check point's NEES would pass whatever its error)."""
     C = np.asarray(C, float)
 
     def bad(i, why):
@@ -153,7 +155,17 @@ def point_covariance_problem(ids, role, C):
     if sing.size:
         return bad(sing[0], f"is singular (eigenvalues {np.round(ev[sing[0]], 6).tolist()} m^2): a GCP is "
                             "either exact (all zero) or has a positive-definite covariance")
+    control = np.isin(np.asarray(role), ("gcp", "check"))
+    loose = np.flatnonzero(control & (ev[:, -1] > MAX_CONTROL_SIGMA_M**2))
+    if loose.size:
+        i = loose[0]
+        return int(i), (f"point {ids[i]!r} ({role[i]}): a coordinate sigma of {np.sqrt(ev[i, -1]):.3g} m, above "
+                        f"{MAX_CONTROL_SIGMA_M:g} m: a point known that poorly controls or checks nothing; give it "
+                        "role tie (or its real accuracy)")
     return None
+
+
+MAX_CONTROL_SIGMA_M = 1e4  # a GCP or check point sigma above this (metres) is a typo or a tie point
 
 
 @dataclass(frozen=True)

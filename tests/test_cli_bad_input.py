@@ -175,6 +175,10 @@ def files(tmp_path_factory):
     gj["features"][0]["properties"]["sigmas_enu_m"] = ["a", 1, 1]
     f["gj_sig_text"] = d / "gj_sig_text.geojson"
     f["gj_sig_text"].write_text(json.dumps(gj))
+    gj = json.loads(QB_GCPS.read_text())
+    gj["features"][2]["properties"]["sigmas_enu_m"] = [1e6, 1e6, 1e6]
+    f["gj_loose"] = d / "gj_loose.geojson"
+    f["gj_loose"].write_text(json.dumps(gj))
     f["full"] = d / "full_out"
     f["full"].mkdir()
     (f["full"] / "old.txt").write_text("an earlier result\n")
@@ -353,6 +357,8 @@ CASES = [
      r"gj_feature\.geojson: not a GeoJSON FeatureCollection \(its type is 'Feature'\)", (NEW,)),
     ("refine: GeoJSON sigmas as text", "refine {qb} --gcps {gj_sig_text} --out " + NEW, 2,
      r"gj_sig_text\.geojson: point .*: sigmas must be 3 positive metres", (NEW,)),
+    ("refine: a GCP sigma of 1000 km", "refine {qb} --gcps {gj_loose} --out " + NEW, 2,
+     r"gj_loose\.geojson: point .* \(gcp\): a coordinate sigma of 1e\+06 m, above 10000 m.*role tie", (NEW,)),
     ("triangulate: --out empty", "triangulate {block} --out=", 2, r"--out is empty: name the output folder", ()),
     ("triangulate: a folder for the block file", "triangulate {dir} --out " + NEW, 2,
      r"bad_input\d*: cannot read: Is a directory$", (NEW,)),

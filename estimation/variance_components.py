@@ -23,7 +23,11 @@ Policy (`estimate`): a group's estimate is always reported; its weights are scal
 - in ``mode="test"`` (the default), the data contradict the assumed sigma: the two-sided
   chi-square test of ``r_g s_g ~ chi2(r_g)`` rejects at `ALPHA`. Where the data agree with
   the assumptions, the a-priori weights are kept and the answer is unchanged. ``"always"``
-  reweights every estimable group, ``"off"`` reports only.
+  reweights every estimable group, ``"off"`` reports only;
+- the group does not fit implausibly well: a factor below `MIN_FACTOR` (sigmas a thousandth
+  of the assumed ones or less) means measurements that fit exactly (simulated, copied from
+  a projection, or rounded to the model), and scaling to them would report covariances a
+  million times too small; such a group keeps its assumed weights, with a note.
 
 A prior-data conflict test (`prior_conflict`) asks whether a parameter group's estimate
 is compatible with its prior: with ``d = x_hat - x_0``, under the prior and the data's
@@ -47,11 +51,13 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import stats
 
-__all__ = ["ALPHA", "MIN_REDUNDANCY", "MODES", "PriorConflict", "VarianceComponent", "estimate",
+__all__ = ["ALPHA", "MIN_FACTOR", "MIN_REDUNDANCY", "MODES", "PriorConflict", "VarianceComponent", "estimate",
            "group_redundancy", "prior_conflict", "two_sided_p"]
 
 MIN_REDUNDANCY = 5.0
 """Fewest degrees of freedom (sum of redundancy numbers) for a group's weights to be scaled."""
+MIN_FACTOR = 1e-6
+"""Smallest variance factor a group is reweighted to (sigmas 1e-3 of the assumed ones)."""
 ALPHA = 0.01
 """Two-sided level at which ``mode="test"`` calls a group's assumed sigma contradicted."""
 MODES = ("test", "always", "off")
@@ -187,27 +193,35 @@ def estimate(solve: Callable, groups: Sequence[str], *, mode: str = "test", max_
     estimable = r0 >= MIN_REDUNDANCY
     fixed = np.zeros(G, bool)
     fixed[list(report_only)] = True
-    cand = estimable & ~fixed
-    apply = np.zeros(G, bool)
-    state, r, total, settled = first, r0, f0.copy(), True
-    p_it = np.full(G, np.nan)  # p-value of the iterated factor, where the groups were iterated
-    if mode == "always" and cand.any():
-        apply = cand
-        state, total, r, settled = _helmert(solve, first, np.ones(G), apply, f0, max_iter, tol)
-    elif mode == "test" and (cand & (p0 < ALPHA)).any():
-        # iterate every estimable group (one group's wrong sigma leaks into the others' residuals,
-        # so the first estimates of the others are biased), then keep the scaling only where the
-        # iterated factor still contradicts the assumed sigma
-        it_state, it_total, it_r, settled = _helmert(solve, first, np.ones(G), cand, f0, max_iter, tol)
-        p_it = np.array([two_sided_p(rg * fg, rg) if c else np.nan for rg, fg, c in zip(it_r, it_total, cand)])
-        apply = cand & (p_it < ALPHA)
-        state, total, r = it_state, it_total, it_r
-        if apply.any() and not np.array_equal(apply, cand):
-            state, total_k, r, settled = _helmert(solve, it_state, np.where(apply, it_total, 1.0), apply,
-                                                  np.ones(G), max_iter, tol)
-            total = np.where(apply, total_k, it_total)
-        elif not apply.any():
-            state = first
+    exact = estimable & (f0 < MIN_FACTOR)
+    exact_factor = np.where(exact, f0, np.nan)  # the factor that showed a group to fit exactly
+    while True:  # once more without a group whose iterated factor fell below MIN_FACTOR
+        cand = estimable & ~fixed & ~exact
+        apply = np.zeros(G, bool)
+        state, r, total, settled = first, r0, f0.copy(), True
+        p_it = np.full(G, np.nan)  # p-value of the iterated factor, where the groups were iterated
+        if mode == "always" and cand.any():
+            apply = cand
+            state, total, r, settled = _helmert(solve, first, np.ones(G), apply, f0, max_iter, tol)
+        elif mode == "test" and (cand & (p0 < ALPHA)).any():
+            # iterate every estimable group (one group's wrong sigma leaks into the others' residuals,
+            # so the first estimates of the others are biased), then keep the scaling only where the
+            # iterated factor still contradicts the assumed sigma
+            it_state, it_total, it_r, settled = _helmert(solve, first, np.ones(G), cand, f0, max_iter, tol)
+            p_it = np.array([two_sided_p(rg * fg, rg) if c else np.nan for rg, fg, c in zip(it_r, it_total, cand)])
+            apply = cand & (p_it < ALPHA)
+            state, total, r = it_state, it_total, it_r
+            if apply.any() and not np.array_equal(apply, cand):
+                state, total_k, r, settled = _helmert(solve, it_state, np.where(apply, it_total, 1.0), apply,
+                                                      np.ones(G), max_iter, tol)
+                total = np.where(apply, total_k, it_total)
+            elif not apply.any():
+                state = first
+        too_exact = cand & (np.asarray(total, float) < MIN_FACTOR)
+        if not too_exact.any():
+            break
+        exact |= too_exact
+        exact_factor = np.where(too_exact, total, exact_factor)
     # the groups at their assumed weights: their factor from the final adjustment's residuals
     _, wss_f, r, _ = state
     r = np.asarray(r, float)
@@ -227,6 +241,11 @@ def estimate(solve: Callable, groups: Sequence[str], *, mode: str = "test", max_
         elif np.isfinite(p_it[g]):
             note = (f"consistent with the assumed sigma once the other groups were reweighted (iterated factor "
                     f"{fg:.3g}, p = {p_it[g]:.2g}); assumed weights kept")
+        elif exact[g] and not fixed[g] and mode != "off":
+            note = (f"fits implausibly well (sigmas {np.sqrt(max(exact_factor[g], 0.0)):.3g} x the assumed when "
+                    f"iterated, below "
+                    f"{np.sqrt(MIN_FACTOR):g}): exact measurements (simulated, or computed from a model)? "
+                    "assumed weights kept, so the covariances are the assumed ones")
         elif not estimable[g]:
             note = (f"not estimable: redundancy {r0[g]:.2g} < {MIN_REDUNDANCY:g} (too few degrees of freedom); "
                     "assumed weights kept")

@@ -13,7 +13,7 @@ from scipy import stats
 
 from estimation.graph_redundancy import factor_leverages
 from estimation.refinement import ground_sample_distance_m, refine_compensation
-from estimation.variance_components import MIN_REDUNDANCY, estimate, prior_conflict
+from estimation.variance_components import MIN_FACTOR, MIN_REDUNDANCY, estimate, prior_conflict
 from factors import LocalFrame, gcp_prior_factor, read_rpc
 from factors.sensor_factors import sensor_factor, sensor_prior_factor
 from factors.sensors import RPCSensor
@@ -122,6 +122,21 @@ def test_right_sigmas_are_kept_and_wrong_ones_reweighted():
     _, _, comps = estimate(_two_group_regression(rng, true_sigma=(0.5, 1.0)), ["a", "b"])
     assert comps[0].applied and not comps[1].applied
     assert abs(comps[0].sigma_scale - 0.5) < 3 * 0.5 * 0.5 * comps[0].sd / comps[0].factor
+
+
+def test_exact_measurements_are_not_reweighted_to_zero():
+    """A group whose rows fit exactly (sigma 1e-12, assumed 1: measurements computed from the
+    model) keeps its assumed weights in every mode but off, with a note; reweighting would
+    report covariances 1e24 times too small. A group 1/200 of its assumed sigma (above
+    MIN_FACTOR) is still reweighted to that."""
+    rng = np.random.default_rng(14)
+    for mode in ("test", "always"):
+        state, first, comps = estimate(_two_group_regression(rng, true_sigma=(1e-12, 1.0)), ["a", "b"], mode=mode)
+        assert not comps[0].applied and "implausibly well" in comps[0].note, comps[0]
+        assert comps[1].applied == (mode == "always") and abs(comps[1].sigma_scale - 1) < 0.3
+    assert (5e-3) ** 2 > MIN_FACTOR
+    _, _, comps = estimate(_two_group_regression(rng, true_sigma=(5e-3, 1.0)), ["a", "b"])
+    assert comps[0].applied and abs(comps[0].sigma_scale - 5e-3) < 5e-3 * 4 * np.sqrt(2 / comps[0].redundancy)
 
 
 def test_too_few_degrees_of_freedom_are_not_reweighted():

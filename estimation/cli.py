@@ -999,11 +999,19 @@ def _refuse_failed_fit(r, args) -> None:
     meas = next((c for c in r.variance_components if c.group == "image measurements"), None)
     scale = meas.sigma_scale if meas is not None and np.isfinite(meas.factor) else float("nan")
     if r.gcp_rms_px_after > MAX_FIT_RMS_PX and not scale <= MAX_SIGMA_SCALE:
+        per = sorted(((float(np.sqrt(np.mean(np.square(t.residuals_px)))), t.id) for t in r.gcp_tests
+                      if not t.rejected and np.size(t.residuals_px)), reverse=True)
+        worst = ""
+        if len(per) >= 2:
+            top = [x for x in per if x[0] > MAX_FIT_RMS_PX][:min(3, len(per) - 1)] or per[:min(3, len(per) - 1)]
+            worst = (f"; largest GCP residuals {', '.join(f'{pid!r} {v:.3g} px' for v, pid in top)}, the other "
+                     f"{len(per) - len(top)} at most {per[len(top)][0]:.3g} px")
         raise CommandFailed(
             f"{args.gcps}: the refined models do not fit the GCPs: {r.gcp_rms_px_after:.3g} px RMS after the "
             f"{args.method} correction ({r.gcp_rms_px_before:.3g} px before), {scale:.3g} x the measurement sigma: "
             "a wrong image order (the RPC files in the order of the GCP columns?), model, coordinate system or "
-            "pixel convention rather than a bias; nothing written")
+            "pixel convention rather than a bias, or blunders in more GCPs than the screening can locate"
+            f"{worst}; nothing written")
 
 
 def _refine_into(args, models, pts, obs, datums, sigma_source, stems, out, final, said) -> int:

@@ -179,6 +179,12 @@ def files(tmp_path_factory):
     gj["features"][2]["properties"]["sigmas_enu_m"] = [1e6, 1e6, 1e6]
     f["gj_loose"] = d / "gj_loose.geojson"
     f["gj_loose"].write_text(json.dumps(gj))
+    gj = json.loads(QB_GCPS.read_text())
+    for k in (1, 3):  # two 40 px blunders among five GCPs: more than the screening can locate
+        gj["features"][k]["properties"]["ji"][0] += 40.0
+    f["gj_two_blunders"] = d / "gj_two_blunders.geojson"
+    f["gj_two_blunders"].write_text(json.dumps(gj))
+    f["two_blunder_ids"] = "|".join(re.escape(repr(gj["features"][k]["properties"]["id"])) for k in (1, 3))
     f["full"] = d / "full_out"
     f["full"].mkdir()
     (f["full"] / "old.txt").write_text("an earlier result\n")
@@ -359,6 +365,9 @@ CASES = [
      r"gj_sig_text\.geojson: point .*: sigmas must be 3 positive metres", (NEW,)),
     ("refine: a GCP sigma of 1000 km", "refine {qb} --gcps {gj_loose} --out " + NEW, 2,
      r"gj_loose\.geojson: point .* \(gcp\): a coordinate sigma of 1e\+06 m, above 10000 m.*role tie", (NEW,)),
+    ("refine: two GCP blunders of 40 px", "refine {qb} --gcps {gj_two_blunders} --out " + NEW, 1,
+     r"do not fit the GCPs.*or blunders in more GCPs than the screening can locate; largest GCP residuals "
+     r"({two_blunder_ids}) \d+(\.\d+)? px, ({two_blunder_ids}) \d+(\.\d+)? px, the other 3 at most", (NEW,)),
     ("triangulate: --out empty", "triangulate {block} --out=", 2, r"--out is empty: name the output folder", ()),
     ("triangulate: a folder for the block file", "triangulate {dir} --out " + NEW, 2,
      r"bad_input\d*: cannot read: Is a directory$", (NEW,)),

@@ -204,6 +204,26 @@ def _distinct_inputs(files, option) -> None:
                 raise CLIError(f"{option} {files[a]} is given twice (images {b} and {a}): each image needs its own RPC")
 
 
+def _distinct_models(models, files, option) -> None:
+    """Refuse two images with identical RPCs (every offset, scale and coefficient equal): a
+    copy of one image's file under another name, which `_distinct_inputs` cannot see; two
+    acquisitions never share a model, and their rays would coincide."""
+    def key(m):
+        return (m.line_off, m.samp_off, m.lat_off, m.long_off, m.height_off, m.line_scale, m.samp_scale,
+                m.lat_scale, m.long_scale, m.height_scale,
+                *(tuple(np.asarray(c, float).ravel()) for c in (m.line_num_coeff, m.line_den_coeff,
+                                                                 m.samp_num_coeff, m.samp_den_coeff)))
+
+    seen = {}
+    for a, m in enumerate(models):
+        k = key(m)
+        if k in seen:
+            b = seen[k]
+            raise CLIError(f"{option} {files[a]} (image {a}) and {files[b]} (image {b}) hold identical RPCs: a copy "
+                           "of one image's file? each image needs its own RPC")
+        seen[k] = a
+
+
 def _about(path, exc) -> str:
     """``exc``'s message prefixed by the file it is about, unless it already names it first."""
     msg = str(exc)
@@ -404,6 +424,7 @@ def _cmd_intersect(args) -> int:
     _check_out(args, *args.rpc, args.csv, suffixes=(".csv", ".geojson", ".json"))
     _distinct_inputs(args.rpc, "--rpc")
     models = [_load(f) for f in args.rpc]
+    _distinct_models(models, args.rpc, "--rpc")
     if len(models) < 2:
         raise CLIError("give at least two --rpc files (one per image)")
     ids, col, row, sig, has_sigma = _read_measurements(args.csv, len(models))
@@ -954,6 +975,7 @@ def _cmd_refine(args) -> int:
     datum = _datum_name(args.vertical_datum, "--vertical-datum")
     _distinct_inputs(args.rpc, "RPC")
     models = [_load(f) for f in args.rpc]
+    _distinct_models(models, args.rpc, "RPC")
     pts, obs, datums, sigma_source = read_gcps(args.gcps, len(models), datum, args.sigma_px, args.crs)
     if not (pts.role == "gcp").any():
         raise CLIError(f"{args.gcps}: no GCPs (points with role gcp): --method {args.method} needs ground control")

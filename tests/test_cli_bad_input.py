@@ -40,7 +40,11 @@ def files(tmp_path_factory):
     shutil.copy(QB, f["qb"])
     for name in ("a", "b"):  # two images whose RPC files have the same name (vendors do this)
         (d / name).mkdir()
-        shutil.copy(QB, d / name / "qb_rpc.json")
+        qb = json.loads(QB.read_text())  # image b's model 1e-6 px apart: two images never share an RPC
+        qb["RPC"]["LINE_OFF"] = repr(float(qb["RPC"]["LINE_OFF"]) + (1e-6 if name == "b" else 0.0))
+        (d / name / "qb_rpc.json").write_text(json.dumps(qb))
+    f["qb_copy"] = d / "qb_copy_rpc.json"
+    shutil.copy(QB, f["qb_copy"])
     f["garbage"] = d / "garbage_RPC.txt"
     f["garbage"].write_text("LINE_OFF: twelve\nthis is not an RPC\n")
     text = (PLEIADES.parent / "gdal_ikonos_hobart_rpc.txt").read_text()
@@ -368,6 +372,10 @@ CASES = [
     ("refine: two GCP blunders of 40 px", "refine {qb} --gcps {gj_two_blunders} --out " + NEW, 1,
      r"do not fit the GCPs.*or blunders in more GCPs than the screening can locate; largest GCP residuals "
      r"({two_blunder_ids}) \d+(\.\d+)? px, ({two_blunder_ids}) \d+(\.\d+)? px, the other 3 at most", (NEW,)),
+    ("refine: a byte-identical copy of an RPC", "refine {qb} {qb_copy} --gcps {gcps_two} --out " + NEW, 2,
+     r"RPC .*qb_copy_rpc\.json \(image 1\) and .*qb_rpc\.json \(image 0\) hold identical RPCs", (NEW,)),
+    ("intersect: a byte-identical copy of an RPC", "intersect --rpc {qb} --rpc {qb_copy} --csv {meas}", 2,
+     r"--rpc .*qb_copy_rpc\.json \(image 1\) and .*qb_rpc\.json \(image 0\) hold identical RPCs", ()),
     ("triangulate: --out empty", "triangulate {block} --out=", 2, r"--out is empty: name the output folder", ()),
     ("triangulate: a folder for the block file", "triangulate {dir} --out " + NEW, 2,
      r"bad_input\d*: cannot read: Is a directory$", (NEW,)),

@@ -122,6 +122,7 @@ __all__ = [
     "DEMSample",
     "DEMLocation",
     "DEM_DATUMS",
+    "DEM_HEIGHT_LIMIT_M",
     "DEM_SAMPLE_STATUS",
     "LOCATE_STATUS",
     "DEFAULT_TOL_M",
@@ -264,6 +265,11 @@ def _undulation_hook(lon_deg, lat_deg) -> np.ndarray:
     return np.asarray(geoid_undulation_m(lon_deg, lat_deg), dtype=float)
 
 
+DEM_HEIGHT_LIMIT_M = 12_000.0
+"""Heights beyond +-12 km are not the Earth's surface (Everest 8.8 km, the Dead Sea -0.4 km,
+the geoid within -106..85 m): a node there is an undeclared fill value (-32768, 1e30, -3.4e38)."""
+
+
 @dataclass(frozen=True, eq=False)
 class DEM:
     """A raster of terrain heights above the WGS84 ellipsoid.
@@ -309,6 +315,14 @@ class DEM:
             raise ValueError("the DEM's heights must be finite or nodata, got infinite values")
         if not np.isfinite(H).any():
             raise ValueError("the DEM has no valid height (every node is nodata)")
+        with np.errstate(invalid="ignore"):
+            off = np.argwhere(np.abs(H) > DEM_HEIGHT_LIMIT_M)
+        if off.size:
+            r, c = off[0]
+            raise ValueError(f"{self.path or 'the DEM'}: {len(off)} node(s) with heights beyond +-{DEM_HEIGHT_LIMIT_M:g} m, "
+                             f"e.g. {H[r, c]:g} m at row {r}, column {c}: an undeclared nodata value? ("
+                             + ("declare it in the file: gdal_edit.py -a_nodata VALUE FILE)" if self.path else
+                                "give it as `nodata` to DEM.from_array)"))
         H.setflags(write=False)
         object.__setattr__(self, "heights_m", H)
         t = tuple(float(v) for v in tuple(self.transform)[:6])

@@ -558,6 +558,12 @@ def test_argument_errors(rpc, rpc_sensor):
         locate_on_dem("rpc", 100.0, 100.0, dem, dem_sigma_m=1)
     with pytest.raises(ValueError, match="heights_m"):
         DEM(np.zeros((1, 5)), tr, "EPSG:4326")
+    spiked = np.array(H, float)
+    spiked[3, 4] = 1e30  # an undeclared fill value: every ray would miss the terrain
+    with pytest.raises(ValueError, match=r"1 node\(s\) with heights beyond \+-12000 m, e.g. 1e\+30 m at row 3, "
+                                         r"column 4: an undeclared nodata value"):
+        DEM(spiked, tr, "EPSG:4326")
+    assert np.isnan(DEM.from_array(spiked, tr, "EPSG:4326", nodata=1e30).heights_m[3, 4])
     # an RPCModel is wrapped in its own frame
     c, r_ = rpc.project(rpc.long_off, rpc.lat_off, 400.0)
     a = locate_on_dem(rpc, c, r_, dem, dem_sigma_m=1.0)

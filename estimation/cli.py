@@ -247,8 +247,17 @@ def _cmd_project(args) -> int:
         i = int(off[0])
         raise CLIError(f"{args.csv + ': line ' + str(i + 2) if args.csv else 'point ' + str(i + 1)}: lon_deg "
                        f"{lon[i]:g}, lat_deg {lat[i]:g} is not a place on the globe")
+    from factors.rpc import DenominatorError
+
     try:
         col, row = m.project(lon, lat, h)
+    except DenominatorError as exc:
+        idx = np.asarray(exc.indices)
+        where = ", ".join(str(i + (2 if args.csv else 1)) for i in idx[:10]) + (" ..." if idx.size > 10 else "")
+        raise CLIError(f"{args.csv + ': ' if args.csv else ''}{'line' if args.csv else 'point'}"
+                       f"{'s' if idx.size > 1 else ''} {where}: the RPC's denominator is (nearly) zero there "
+                       f"({idx.size} point(s)): far outside its ground box (centre lon {m.long_off:g}, lat "
+                       f"{m.lat_off:g} deg, height {m.height_off:g} m)") from exc
     except ValueError as exc:
         raise CLIError(f"{args.csv or 'the points'}: {exc}") from exc
     with _out(args) as f:

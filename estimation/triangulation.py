@@ -1070,8 +1070,11 @@ class _Problem:
         bad = pr.status != 0
         if bad.any():
             why = ", ".join(PROJECTION_STATUS.get(c, f"status {c}") for c in sorted(set(pr.status[bad].tolist())))
-            raise _ProjectionFailure(f"image {self.images[m].id!r}: {int(bad.sum())} point(s) not imaged ({why})",
-                                     idx[bad])
+            pts = np.unique(self.obs.point[idx[bad]])
+            named = ", e.g. point " + ", ".join(repr(self.block.points.ids[i]) for i in pts[:3]) + (
+                " ..." if pts.size > 3 else "")
+            raise _ProjectionFailure(f"image {self.images[m].id!r}: {int(bad.sum())} point(s) not imaged ({why})"
+                                     f"{named}", idx[bad])
         res = pr.pixels - self.meas[idx]
         if not want:
             return res, None

@@ -276,6 +276,7 @@ def _cmd_project(args) -> int:
 
 
 DOMAIN_LIMIT = 1.5  # normalised RPC coordinates beyond this: outside the fitted domain
+INTERSECT_DOMAIN_MARGIN = 0.1  # intersect's status 5: a point beyond 1.1 of an observing RPC's box
 
 
 def _cmd_localize(args) -> int:
@@ -447,7 +448,8 @@ def _cmd_intersect(args) -> int:
                            f"half-widths from its centre); {far.size} measurement(s) like it")
     sigma = sig if has_sigma else args.sigma_px
     try:
-        r = intersect(models, col, row, sigma_px=sigma, min_angle_deg=args.min_angle_deg, allow_failures=True)
+        r = intersect(models, col, row, sigma_px=sigma, min_angle_deg=args.min_angle_deg, allow_failures=True,
+                      domain_margin=INTERSECT_DOMAIN_MARGIN)
     except (ValueError, TypeError) as exc:
         raise CLIError(str(exc)) from exc
     C = r.cov_enu_m2
@@ -469,6 +471,10 @@ def _cmd_intersect(args) -> int:
         "n_obs": r.n_obs, "angle_deg": r.angle_deg, "rms_px": rms, "status": r.status,
         "message": [_cli_words(INTERSECTION_STATUS[int(k)]) for k in r.status],
     }
+    for i in np.flatnonzero(r.status == 5):  # name the images whose ground box the point leaves
+        out_of = [f"image {k} ({args.rpc[k]})" for k in np.flatnonzero(r.outside_domain[i])]
+        if out_of:
+            cols["message"][i] = f"outside the ground box of {', '.join(out_of)}"
     pv = r.p_value
     flagged = pv < args.alpha
     cols |= {"chi2": np.where(r.ok, r.chi2, np.nan), "dof": np.where(r.ok, r.dof, 0), "p_value": pv,

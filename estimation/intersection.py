@@ -114,6 +114,9 @@ class IntersectionResult:
     solver : str
     frame : str
         Description of the covariance axes.
+    outside_domain : (N, M) ndarray of bool or None
+        Where the point's estimate lies outside that observing image's RPC ground box
+        (``domain_margin``): the images behind status 5.
     """
 
     lon_deg: np.ndarray
@@ -131,6 +134,7 @@ class IntersectionResult:
     variance_factor: float
     solver: str
     frame: str = "east, north, up at each point (m, m^2)"
+    outside_domain: np.ndarray | None = None
 
     @property
     def sigma_enu_m(self) -> np.ndarray:
@@ -381,7 +385,8 @@ def _solve_points(p: _Problem, h0_m, solver, tol_m, max_iter, min_angle_deg, dom
 
     Returns a dict of per-point arrays: ``lon, lat, h`` (NaN only where no
     estimate was made), ``cov`` (n, 3, 3), ``residuals`` (n, M, 2),
-    ``iterations``, ``converged``, ``status``, ``angle``, ``chi2``, ``n_obs``; failed
+    ``iterations``, ``converged``, ``status``, ``angle``, ``chi2``, ``n_obs``, ``outside``
+    (n, M) (the point's estimate is outside that observing image's RPC domain); failed
     points are not yet blanked (see `intersect`). Every point is computed
     independently of the others, so splitting a problem into chunks does
     not change any number.
@@ -394,6 +399,7 @@ def _solve_points(p: _Problem, h0_m, solver, tol_m, max_iter, min_angle_deg, dom
     iters = np.zeros(N, np.int64)
     conv = np.zeros(N, bool)
     cov = np.full((N, 3, 3), np.nan)
+    outside = np.zeros((N, M), bool)
 
     idx = np.flatnonzero(status == 0)
     lo, la, hh, has_guess = _initial_guess(p, h0_m, idx)
@@ -433,10 +439,12 @@ def _solve_points(p: _Problem, h0_m, solver, tol_m, max_iter, min_angle_deg, dom
             inside = np.ones(fin.size, bool)
             for m, model in enumerate(p.models):
                 s = p.seen[fin, m]
-                inside[s] &= model.in_domain(lon[fin[s]], lat[fin[s]], h[fin[s]], margin=domain_margin)
+                ins = model.in_domain(lon[fin[s]], lat[fin[s]], h[fin[s]], margin=domain_margin)
+                outside[fin[s][~ins], m] = True
+                inside[s] &= ins
             status[fin[~inside & (status[fin] == 0)]] = 5
     return dict(lon=lon, lat=lat, h=h, cov=cov, residuals=residuals, iterations=iters, converged=conv,
-                status=status, angle=angle, chi2=chi2, n_obs=p.seen.sum(axis=1))
+                status=status, angle=angle, chi2=chi2, n_obs=p.seen.sum(axis=1), outside=outside)
 
 
 CHUNK_POINTS = 262_144
@@ -567,6 +575,7 @@ def intersect(
             lon=np.empty(N), lat=np.empty(N), h=np.empty(N), cov=np.empty((N, 3, 3)),
             residuals=np.empty((N, M, 2)), iterations=np.empty(N, np.int64), converged=np.empty(N, bool),
             status=np.empty(N, np.int64), angle=np.empty(N), chi2=np.empty(N), n_obs=np.empty(N, np.int64),
+            outside=np.empty((N, M), bool),
         )
         for a in range(0, N, chunk):
             b = min(a + chunk, N)
@@ -592,7 +601,7 @@ def intersect(
     result = IntersectionResult(
         lon_deg=lon, lat_deg=lat, h_m=h, cov_enu_m2=cov, residuals_px=residuals, iterations=out["iterations"],
         converged=out["converged"], status=status, n_obs=n_obs, angle_deg=out["angle"], chi2=chi2, dof=dof,
-        variance_factor=vf, solver=solver,
+        variance_factor=vf, solver=solver, outside_domain=out["outside"],
     )
     if bad.any() and not allow_failures:
         ib = np.flatnonzero(bad)

@@ -588,3 +588,30 @@ def test_localize_flags_an_extrapolation(capsys):
     assert main(["rpc", "localize", RPC, "--col-px", "18000", "--row-px", "18000", "--h-m", repr(h)]) == 1
     assert "outside the RPC's ground box or height range" in capsys.readouterr().err
     assert main(["rpc", "localize", RPC, "--col-px", "18000", "--row-px", "18000", "--h-m", "300"]) == 0
+
+
+def test_intersect_names_the_images_whose_ground_box_a_point_leaves(tmp_path, capsys):
+    """A point 1.25 ground-box half-widths east of the centre (inside both images' pixel
+    range, outside both RPCs' fitted box beyond the 0.1 margin) has status 5 and a message
+    naming both images; a point at the centre has none. The images named agree with
+    RPCModel.in_domain at the true point (the estimate is blanked, so the truth is the check)."""
+    from factors import read_rpc
+
+    files = [RPC, str(rpc_path("s2p_phr1a_calanques2_RPC.XML"))]
+    models = [read_rpc(f) for f in files]
+    a = models[0]
+    pts = {"far": (a.long_off + 1.25 * a.long_scale, a.lat_off, a.height_off), "mid": (a.long_off, a.lat_off,
+                                                                                       a.height_off)}
+    rows = ["point_id,image,col_px,row_px"]
+    for pid, (lo, la, h) in pts.items():
+        for k, m in enumerate(models):
+            c, r = m.project(lo, la, h)
+            rows.append(f"{pid},{k},{float(c)!r},{float(r)!r}")
+    f = tmp_path / "m.csv"
+    f.write_text("\n".join(rows) + "\n")
+    main(["intersect", "--rpc", files[0], "--rpc", files[1], "--csv", str(f)])
+    out = {r["point_id"]: r for r in _csv(capsys.readouterr().out)}
+    expect = [k for k, m in enumerate(models) if not m.in_domain(*pts["far"], margin=0.1)]
+    assert out["far"]["status"] == "5" and expect == [0, 1]
+    assert out["far"]["message"] == "outside the ground box of " + ", ".join(f"image {k} ({files[k]})" for k in expect)
+    assert out["mid"]["status"] == "0" and out["mid"]["message"] == "ok"

@@ -188,6 +188,11 @@ __all__ = [*compensation.__all__, *geodesy.__all__, *rotations.__all__, *_FRAME,
            *_RENAMED]
 __all__ += geoid.__all__  # EGM96 undulations and vertical datums (factors.geoid)
 
+from . import csm  # noqa: E402  usgscsm cameras (factors.csm)
+from .csm import CSMFormatError, CSMFrame, CSMLineScanner, read_csm  # noqa: E402
+
+__all__ += ["CSMFormatError", "CSMFrame", "CSMLineScanner", "read_csm"]
+
 
 def __getattr__(name):
     import importlib

@@ -112,7 +112,7 @@ from typing import Any
 import gtsam
 import numpy as np
 
-from factors import LocalFrame, compensation_indices, enu_rotation
+from factors import LocalFrame, compensation_indices, enu_rotation, frame_from_dict
 from factors.sensors import PROJECTION_STATUS, SENSOR_KINDS, Sensor, make_sensor, partial_sigmas, sensor_class
 
 from .blunders import (
@@ -256,7 +256,8 @@ class BlockImage:
         probe = self.model
         if not isinstance(self.model, Sensor):
             try:
-                probe = sensor_class(self.sensor).from_model(self.model, _PROBE_FRAME, **self.options())
+                cls = sensor_class(self.sensor)
+                probe = cls.from_model(self.model, _probe_frame(cls, self.model), **self.options())
             except TypeError as exc:
                 raise TypeError(f"`model` of {self.sensor} image {self.id!r}: {exc}") from None
         if self.io_group is not None and not probe.io_names:
@@ -289,6 +290,18 @@ class BlockImage:
 
 
 _PROBE_FRAME = LocalFrame(0.0, 0.0, 0.0)  # only for validating a model's type in BlockImage
+
+
+def _probe_frame(cls, model) -> LocalFrame:
+    """A frame to validate ``model`` in: the kind's own default frame for it (on the model's
+    body: a usgscsm camera of Mars), else a WGS84 one."""
+    default = getattr(cls, "default_frame", None)
+    if default is not None:
+        try:
+            return default(model)
+        except Exception:  # a model of the wrong type: from_model names it
+            pass
+    return _PROBE_FRAME
 
 
 @dataclass(frozen=True)
@@ -648,12 +661,10 @@ def read_block(path, *, default_sigma_px: float = 1.0) -> Block:
         raise ValueError(f"{where}: `format` must be one of {READ_FORMATS}, got {fmt!r}")
     frame = None
     if d.get("frame") is not None:
-        fr = d["frame"]
         try:
-            frame = LocalFrame(*(_finite_float(_need(fr, k, f"{where}: `frame`"), f"{where}: `frame.{k}`")
-                                 for k in ("lon_deg", "lat_deg", "h_m")))
+            frame = frame_from_dict(d["frame"], "frame")
         except ValueError as exc:
-            raise ValueError(f"{where}: `frame`: {exc}" if not str(exc).startswith(where) else str(exc)) from None
+            raise ValueError(f"{where}: {exc}") from None
     images, image_entry = [], {}
     for n, e in enumerate(_need(d, "images", where)):
         w = f"{where}: images[{n}]"
@@ -853,7 +864,7 @@ def write_block(block: Block, path) -> list[Path]:
     obs = [{"point": P.ids[pi], "image": block.images[ii].id, "col_px": float(c), "row_px": float(r),
             "sigma_px": float(s)} for pi, ii, c, r, s in zip(O.point, O.image, O.col, O.row, O.sigma_px)]
     d = {"format": BLOCK_FORMAT,
-         "frame": {"lon_deg": block.frame.lon_deg, "lat_deg": block.frame.lat_deg, "h_m": block.frame.h_m},
+         "frame": block.frame.to_dict(),
          "sigma_defaults": {k: _sigmas_to_json(v) for k, v in block.sigma_defaults.items()},
          "io_groups": [{"name": g.name, "free": list(g.free), "prior_sigmas": _sigmas_to_json(g.prior_sigmas)}
                        for g in block.io_groups],

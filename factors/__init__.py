@@ -49,6 +49,8 @@ from .ephemeris import (
 )
 from .ephemeris import default_sigma_vector as ephemeris_default_sigmas
 from .geodesy import (
+    WGS84,
+    Ellipsoid,
     SPEED_OF_LIGHT_M_S,
     WGS84_A_M,
     WGS84_B_M,
@@ -58,6 +60,7 @@ from .geodesy import (
     WGS84_INV_F,
     WGS84_OMEGA_E_RAD_S,
     LocalFrame,
+    frame_from_dict,
     ecef2geodetic,
     enu_rotation,
     geodetic2ecef,

@@ -1,18 +1,24 @@
-"""WGS84 geodetic, ECEF and local east-north-up (ENU) coordinates, with Jacobians.
+"""Geodetic, body-fixed (ECEF) and local east-north-up (ENU) coordinates, with Jacobians.
 
 Estimation happens in a local ENU frame in metres about a scene origin
-(`LocalFrame`); results are reported in (lon, lat, h).
+(`LocalFrame`); results are reported in (lon, lat, h). The ellipsoid is a
+property of the frame (`Ellipsoid`, `WGS84` by default): Mars, the Moon or
+Vesta from a camera's radii (`Ellipsoid.from_radii`), the same formulas.
 
 Conventions
 -----------
 =============  ===============================================================
-ellipsoid      WGS84: a = 6378137.0 m, 1/f = 298.257223563 (NIMA TR8350.2)
-geodetic       (lon_deg, lat_deg, h_m): longitude and geodetic latitude in
-               degrees, height in metres above the ellipsoid (not the geoid);
-               lon out of the inverse in (-180, 180], lat in [-90, 90]
-ECEF           p_ecef (..., 3) metres, earth-centred earth-fixed (EPSG:4978):
-               +X towards (lon 0, lat 0), +Y towards (lon 90, lat 0),
-               +Z towards the north pole
+ellipsoid      WGS84 unless a frame says otherwise: a = 6378137.0 m,
+               1/f = 298.257223563 (NIMA TR8350.2); other bodies by their
+               semi-axes (a, a, b), e.g. Mars 3396190 / 3376200 m (IAU)
+geodetic       (lon_deg, lat_deg, h_m): longitude (positive east) and
+               geodetic (ellipsoid-normal; for other bodies planetographic-
+               like, but east-positive) latitude in degrees, height in
+               metres above the ellipsoid (not the geoid); lon out of the
+               inverse in (-180, 180], lat in [-90, 90]
+ECEF           p_ecef (..., 3) metres, body-centred body-fixed (EPSG:4978
+               for the Earth): +X towards (lon 0, lat 0), +Y towards
+               (lon 90, lat 0), +Z towards the north pole
 ENU            p_enu (..., 3) metres about an origin: east, north, up (along
                the ellipsoid normal at the origin); right-handed
 rotation       R (..., 3, 3) has rows e, n, u (unit vectors in ECEF), so
@@ -57,6 +63,7 @@ conversion (cart)" and "Topocentric conversion".
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 from functools import cached_property
@@ -64,6 +71,8 @@ from functools import cached_property
 import numpy as np
 
 __all__ = [
+    "Ellipsoid",
+    "WGS84",
     "WGS84_A_M",
     "WGS84_INV_F",
     "WGS84_F",
@@ -77,6 +86,7 @@ __all__ = [
     "enu_rotation",
     "metres_per_degree",
     "LocalFrame",
+    "frame_from_dict",
 ]
 
 # --- WGS84 ellipsoid: the one place these constants live. -------------------
@@ -106,10 +116,89 @@ SPEED_OF_LIGHT_M_S: float = 299_792_458.0
 
 _DEG = np.pi / 180.0  # radians per degree
 
-# Heights below which the Newton polish of `ecef2geodetic` is skipped: there
-# M + h can approach 0 (points near the Earth's centre, where geodetic
-# coordinates are ill-conditioned anyway). M >= a (1 - e^2) ~ 0.993 a.
-_POLISH_MIN_H_M = -0.5 * WGS84_A_M
+
+
+@dataclass(frozen=True)
+class Ellipsoid:
+    """A body's reference ellipsoid of revolution, semi-axes (a, a, b).
+
+    Parameters
+    ----------
+    a_m : float
+        Equatorial semi-axis a, metres (> 0).
+    b_m : float
+        Polar semi-axis b, metres (0 < b <= a: oblate or a sphere).
+    name : str
+        A label for messages ("WGS84", "Mars", the ISD's body); not compared:
+        two ellipsoids are equal when their axes are.
+    """
+
+    a_m: float
+    b_m: float
+    name: str = dataclasses.field(default="", compare=False)
+
+    def __post_init__(self):
+        for k in ("a_m", "b_m"):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) or not np.isfinite(v) \
+                    or v <= 0:
+                raise ValueError(f"`{k}` of an ellipsoid must be a finite number of metres > 0, got {v!r}")
+            object.__setattr__(self, k, float(v))
+        if self.b_m > self.a_m:
+            raise ValueError(f"the polar semi-axis b_m {self.b_m} m exceeds the equatorial a_m {self.a_m} m: "
+                             "only oblate ellipsoids and spheres are supported")
+        object.__setattr__(self, "name", str(self.name))
+
+    @property
+    def e2(self) -> float:
+        """First eccentricity squared, e^2 = 1 - (b / a)^2 (dimensionless; WGS84's f (2 - f) to the bit)."""
+        return WGS84_E2 if self.is_wgs84 else 1.0 - (self.b_m / self.a_m) ** 2
+
+    @property
+    def is_wgs84(self) -> bool:
+        """True for the WGS84 axes (to 1 micrometre)."""
+        return abs(self.a_m - WGS84_A_M) < 1e-6 and abs(self.b_m - WGS84_B_M) < 1e-6
+
+    def label(self) -> str:
+        """The name, or the axes when it has none (for messages)."""
+        return self.name or f"a = {self.a_m:.3f} m, b = {self.b_m:.3f} m"
+
+    @classmethod
+    def from_radii(cls, a_m, b_m, name: str = "") -> "Ellipsoid":
+        """The ellipsoid of semi-axes (a_m, a_m, b_m) metres; `WGS84` itself when they are WGS84's."""
+        e = cls(a_m, b_m, name)
+        return WGS84 if e.is_wgs84 and not name else e
+
+    def to_dict(self) -> dict:
+        """{"name", "a_m", "b_m"} (JSON-ready)."""
+        return {"name": self.name, "a_m": self.a_m, "b_m": self.b_m}
+
+    @classmethod
+    def from_dict(cls, d, where: str = "ellipsoid") -> "Ellipsoid":
+        """Inverse of `to_dict` (ValueError naming ``where`` and the field)."""
+        if not isinstance(d, dict):
+            raise ValueError(f"`{where}` must be a JSON object with a_m and b_m, got {type(d).__name__}")
+        bad = sorted(set(d) - {"name", "a_m", "b_m"})
+        if bad:
+            raise ValueError(f"`{where}` has unknown field(s) {bad}; expected name, a_m, b_m")
+        for k in ("a_m", "b_m"):
+            if k not in d:
+                raise ValueError(f"`{where}` lacks `{k}` (metres)")
+        try:
+            return cls(d["a_m"], d["b_m"], d.get("name", ""))
+        except ValueError as exc:
+            raise ValueError(f"`{where}`: {exc}") from None
+
+
+WGS84 = Ellipsoid(WGS84_A_M, WGS84_B_M, "WGS84")
+"""The WGS84 ellipsoid (NIMA TR8350.2), every frame's default."""
+
+
+def _polish_min_h(ell: Ellipsoid) -> float:
+    # Heights below which the Newton polish of `ecef2geodetic` is skipped: there
+    # M + h can approach 0 (points near the body's centre, where geodetic
+    # coordinates are ill-conditioned anyway). M >= a (1 - e^2).
+    return -0.5 * ell.a_m
 
 
 # --- validation --------------------------------------------------------------
@@ -133,6 +222,12 @@ def _check_lat(name: str, lat_deg: np.ndarray) -> None:
     if out.any():
         i = np.flatnonzero(out)[0]
         raise ValueError(f"`{name}` must lie in [-90, 90] degrees, got {lat_deg.flat[i]} at flat index {i}")
+
+
+def _ellipsoid(ellipsoid) -> Ellipsoid:
+    if not isinstance(ellipsoid, Ellipsoid):
+        raise TypeError(f"`ellipsoid` must be an Ellipsoid, got {type(ellipsoid).__name__}")
+    return ellipsoid
 
 
 def _geodetic_inputs(lon_deg, lat_deg, h_m) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -160,16 +255,18 @@ def _points(name: str, p) -> np.ndarray:
 
 
 # --- closed forms (radians, metres) -----------------------------------------
-def _radii(sin_phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _radii(sin_phi: np.ndarray, ell: Ellipsoid = None) -> tuple[np.ndarray, np.ndarray]:
     """Prime-vertical radius N and meridian radius M, metres."""
-    w2 = 1.0 - WGS84_E2 * sin_phi**2
-    n = WGS84_A_M / np.sqrt(w2)
-    return n, n * (1.0 - WGS84_E2) / w2
+    ell = WGS84 if ell is None else ell
+    e2 = ell.e2
+    w2 = 1.0 - e2 * sin_phi**2
+    n = ell.a_m / np.sqrt(w2)
+    return n, n * (1.0 - e2) / w2
 
 
-def _scales(phi: np.ndarray, h: np.ndarray) -> np.ndarray:
+def _scales(phi: np.ndarray, h: np.ndarray, ell: Ellipsoid = None) -> np.ndarray:
     """(..., 3): |d p / d lon_deg| m/deg, |d p / d lat_deg| m/deg, |d p / d h_m| = 1."""
-    n, m = _radii(np.sin(phi))
+    n, m = _radii(np.sin(phi), ell)
     return np.stack(
         [(n + h) * np.cos(phi) * _DEG, (m + h) * _DEG, np.ones_like(phi)], axis=-1
     )
@@ -184,60 +281,79 @@ def _enu_rotation_rad(lam: np.ndarray, phi: np.ndarray) -> np.ndarray:
 
 
 # --- pyproj ------------------------------------------------------------------
-@functools.lru_cache(maxsize=1)
-def _geodetic_ecef_transformer():
-    """EPSG:4979 (lon, lat, h) <-> EPSG:4978 (X, Y, Z), built on first use.
+@functools.lru_cache(maxsize=16)
+def _transformer(a_m: float, b_m: float):
+    """(lon, lat, h) <-> (X, Y, Z) on the ellipsoid (a, a, b), built on first use: EPSG:4979 ->
+    EPSG:4978 for WGS84, PROJ's ``longlat`` -> ``geocent`` on the axes otherwise.
 
-    pyproj >= 3.1 Transformers are thread-safe, so one is shared.
+    pyproj >= 3.1 Transformers are thread-safe, so one per ellipsoid is shared.
     """
     import pyproj
 
-    return pyproj.Transformer.from_crs("EPSG:4979", "EPSG:4978", always_xy=True)
+    if Ellipsoid(a_m, b_m).is_wgs84:
+        return pyproj.Transformer.from_crs("EPSG:4979", "EPSG:4978", always_xy=True)
+    axes = f"+a={a_m!r} +b={b_m!r} +no_defs +type=crs"
+    return pyproj.Transformer.from_crs(pyproj.CRS(f"+proj=longlat {axes}"),
+                                       pyproj.CRS(f"+proj=geocent {axes} +units=m"), always_xy=True)
 
 
-def _geodetic2ecef(lon: np.ndarray, lat: np.ndarray, h: np.ndarray) -> np.ndarray:
-    x, y, z = _geodetic_ecef_transformer().transform(
+def _geodetic_ecef_transformer(ell: Ellipsoid = None):
+    ell = WGS84 if ell is None else ell
+    return _transformer(ell.a_m, ell.b_m)
+
+
+def _geodetic2ecef(lon: np.ndarray, lat: np.ndarray, h: np.ndarray, ell: Ellipsoid = None) -> np.ndarray:
+    x, y, z = _geodetic_ecef_transformer(ell).transform(
         lon.ravel(), lat.ravel(), h.ravel(), errcheck=True
     )
     return np.stack([x, y, z], axis=-1).reshape(lon.shape + (3,))
 
 
-def _ecef2geodetic(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _ecef2geodetic(p: np.ndarray, ell: Ellipsoid = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    ell = WGS84 if ell is None else ell
     shape = p.shape[:-1]
     flat = p.reshape(-1, 3)
     x, y, z = flat[:, 0], flat[:, 1], flat[:, 2]
-    lon, lat, h = _geodetic_ecef_transformer().transform(
+    lon, lat, h = _geodetic_ecef_transformer(ell).transform(
         x, y, z, direction="INVERSE", errcheck=True
     )
     lon, lat, h = (np.asarray(v, dtype=np.float64) for v in (lon, lat, h))
-    # One Newton step on (lat, h) in the meridian plane, with the closed-form
+    # Newton steps on (lat, h) in the meridian plane, with the closed-form
     # forward model and its orthogonal Jacobian (d rho, d z) = (M + h) n d phi
-    # + u d h. Longitude from PROJ is atan2(Y, X) and needs no polish.
+    # + u d h. Longitude from PROJ is atan2(Y, X) and needs no polish. One step
+    # on WGS84 (float64 rounding after it); up to six on other bodies (PROJ's
+    # single step is 3 m off on Vesta's e^2 = 0.37 ellipsoid; two steps bring
+    # it to nanometres).
     rho = np.hypot(x, y)
-    phi = lat * _DEG
-    sp, cp = np.sin(phi), np.cos(phi)
-    n, m = _radii(sp)
-    d_rho = rho - (n + h) * cp
-    d_z = z - (n * (1.0 - WGS84_E2) + h) * sp
-    ok = h > _POLISH_MIN_H_M
-    d_phi = np.where(ok, (cp * d_z - sp * d_rho) / np.where(ok, m + h, 1.0), 0.0)
-    d_h = np.where(ok, cp * d_rho + sp * d_z, 0.0)
-    lat = np.clip(lat + d_phi / _DEG, -90.0, 90.0)
-    h = h + d_h
+    ok = h > _polish_min_h(ell)
+    for _ in range(1 if ell.is_wgs84 else 6):
+        phi = lat * _DEG
+        sp, cp = np.sin(phi), np.cos(phi)
+        n, m = _radii(sp, ell)
+        d_rho = rho - (n + h) * cp
+        d_z = z - (n * (1.0 - ell.e2) + h) * sp
+        d_phi = np.where(ok, (cp * d_z - sp * d_rho) / np.where(ok, m + h, 1.0), 0.0)
+        d_h = np.where(ok, cp * d_rho + sp * d_z, 0.0)
+        lat = np.clip(lat + d_phi / _DEG, -90.0, 90.0)
+        h = h + d_h
+        if not ell.is_wgs84 and np.all(np.abs(d_h) < 1e-9 * ell.a_m):
+            break
     return lon.reshape(shape), lat.reshape(shape), h.reshape(shape)
 
 
 # --- public functions -------------------------------------------------------
-def geodetic2ecef(lon_deg, lat_deg, h_m) -> np.ndarray:
-    """WGS84 geodetic coordinates to ECEF.
+def geodetic2ecef(lon_deg, lat_deg, h_m, ellipsoid: Ellipsoid = WGS84) -> np.ndarray:
+    """Geodetic coordinates to ECEF (body-fixed).
 
     Parameters
     ----------
     lon_deg, lat_deg : array_like
         Longitude and geodetic latitude, degrees; |lat_deg| <= 90.
     h_m : array_like
-        Height above the WGS84 ellipsoid, metres. The three broadcast to a
+        Height above the ellipsoid, metres. The three broadcast to a
         shape (...).
+    ellipsoid : Ellipsoid
+        Default `WGS84`.
 
     Returns
     -------
@@ -256,16 +372,18 @@ def geodetic2ecef(lon_deg, lat_deg, h_m) -> np.ndarray:
     form in the module docstring to float64 rounding (~1 nm at the Earth's
     radius).
     """
-    return _geodetic2ecef(*_geodetic_inputs(lon_deg, lat_deg, h_m))
+    return _geodetic2ecef(*_geodetic_inputs(lon_deg, lat_deg, h_m), _ellipsoid(ellipsoid))
 
 
-def ecef2geodetic(p_ecef) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """ECEF to WGS84 geodetic coordinates.
+def ecef2geodetic(p_ecef, ellipsoid: Ellipsoid = WGS84) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """ECEF (body-fixed) to geodetic coordinates.
 
     Parameters
     ----------
     p_ecef : array_like, shape (..., 3)
         ECEF (X, Y, Z), metres.
+    ellipsoid : Ellipsoid
+        Default `WGS84`.
 
     Returns
     -------
@@ -274,7 +392,7 @@ def ecef2geodetic(p_ecef) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     lat_deg : ndarray, shape (...)
         Geodetic latitude in [-90, 90] degrees.
     h_m : ndarray, shape (...)
-        Height above the WGS84 ellipsoid, metres.
+        Height above the ellipsoid, metres.
 
     Raises
     ------
@@ -291,7 +409,7 @@ def ecef2geodetic(p_ecef) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     any height above -a/2 (closer to the Earth's centre the step is skipped
     and PROJ's value returned).
     """
-    return _ecef2geodetic(_points("p_ecef", p_ecef))
+    return _ecef2geodetic(_points("p_ecef", p_ecef), _ellipsoid(ellipsoid))
 
 
 def enu_rotation(lon_deg, lat_deg) -> np.ndarray:
@@ -319,7 +437,7 @@ def enu_rotation(lon_deg, lat_deg) -> np.ndarray:
     return _enu_rotation_rad(lon * _DEG, lat * _DEG)
 
 
-def metres_per_degree(lat_deg, h_m=0.0) -> tuple[np.ndarray, np.ndarray]:
+def metres_per_degree(lat_deg, h_m=0.0, ellipsoid: Ellipsoid = WGS84) -> tuple[np.ndarray, np.ndarray]:
     """Length of one degree of longitude and of latitude at a latitude.
 
     Parameters
@@ -327,8 +445,10 @@ def metres_per_degree(lat_deg, h_m=0.0) -> tuple[np.ndarray, np.ndarray]:
     lat_deg : array_like
         Geodetic latitude, degrees.
     h_m : array_like, default 0.0
-        Height above the WGS84 ellipsoid, metres (0: on the ellipsoid).
+        Height above the ellipsoid, metres (0: on the ellipsoid).
         Broadcasts with `lat_deg` to (...).
+    ellipsoid : Ellipsoid
+        Default `WGS84`.
 
     Returns
     -------
@@ -350,21 +470,24 @@ def metres_per_degree(lat_deg, h_m=0.0) -> tuple[np.ndarray, np.ndarray]:
     degree of longitude and 110574.27 m per degree of latitude.
     """
     _, lat, h = _geodetic_inputs(0.0, lat_deg, h_m)
-    s = _scales(lat * _DEG, h)
+    s = _scales(lat * _DEG, h, _ellipsoid(ellipsoid))
     return s[..., 0], s[..., 1]
 
 
 # --- the local frame ---------------------------------------------------------
 @dataclass(frozen=True)
 class LocalFrame:
-    """A local east-north-up frame in metres about a WGS84 origin.
+    """A local east-north-up frame in metres about an origin on a body's ellipsoid.
 
     Parameters
     ----------
     lon_deg, lat_deg : float
         Origin longitude and geodetic latitude, degrees; |lat_deg| <= 90.
     h_m : float
-        Origin height above the WGS84 ellipsoid, metres.
+        Origin height above the ellipsoid, metres.
+    ellipsoid : Ellipsoid
+        The body's ellipsoid, default `WGS84`: every geodetic coordinate in
+        and out of the frame refers to it.
 
     Raises
     ------
@@ -382,6 +505,7 @@ class LocalFrame:
     lon_deg: float
     lat_deg: float
     h_m: float
+    ellipsoid: Ellipsoid = WGS84
 
     def __post_init__(self):
         for name in ("lon_deg", "lat_deg", "h_m"):
@@ -390,11 +514,23 @@ class LocalFrame:
                 raise ValueError(f"`{name}` must be a scalar, got shape {v.shape}")
             object.__setattr__(self, name, float(v))
         _check_lat("lat_deg", np.asarray(self.lat_deg))
+        _ellipsoid(self.ellipsoid)
+
+    def __repr__(self) -> str:
+        body = "" if self.ellipsoid.is_wgs84 else f", ellipsoid={self.ellipsoid.label()}"
+        return f"LocalFrame(lon_deg={self.lon_deg}, lat_deg={self.lat_deg}, h_m={self.h_m}{body})"
+
+    def to_dict(self) -> dict:
+        """{"lon_deg", "lat_deg", "h_m"} and, off WGS84, "ellipsoid" (JSON-ready)."""
+        d = {"lon_deg": self.lon_deg, "lat_deg": self.lat_deg, "h_m": self.h_m}
+        if not self.ellipsoid.is_wgs84:
+            d["ellipsoid"] = self.ellipsoid.to_dict()
+        return d
 
     @cached_property
     def origin_ecef(self) -> np.ndarray:
         """(3,) ECEF of the origin, metres (read-only)."""
-        p = _geodetic2ecef(*(np.asarray(v) for v in (self.lon_deg, self.lat_deg, self.h_m)))
+        p = _geodetic2ecef(*(np.asarray(v) for v in (self.lon_deg, self.lat_deg, self.h_m)), self.ellipsoid)
         p.setflags(write=False)
         return p
 
@@ -421,14 +557,14 @@ class LocalFrame:
         lon_deg, lat_deg : array_like
             Longitude and geodetic latitude, degrees.
         h_m : array_like
-            Height above the WGS84 ellipsoid, metres. Broadcast to (...).
+            Height above the frame's ellipsoid, metres. Broadcast to (...).
 
         Returns
         -------
         p_enu : ndarray, shape (..., 3)
             East, north, up about the origin, metres.
         """
-        return self._ecef2enu(_geodetic2ecef(*_geodetic_inputs(lon_deg, lat_deg, h_m)))
+        return self._ecef2enu(_geodetic2ecef(*_geodetic_inputs(lon_deg, lat_deg, h_m), self.ellipsoid))
 
     def enu2geodetic(self, p_enu) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """ENU to geodetic.
@@ -442,9 +578,9 @@ class LocalFrame:
         -------
         lon_deg, lat_deg, h_m : ndarray, shape (...)
             Longitude in (-180, 180] and geodetic latitude, degrees; height
-            above the WGS84 ellipsoid, metres.
+            above the frame's ellipsoid, metres.
         """
-        return _ecef2geodetic(self._enu2ecef(_points("p_enu", p_enu)))
+        return _ecef2geodetic(self._enu2ecef(_points("p_enu", p_enu)), self.ellipsoid)
 
     def geodetic2enu_jacobian(self, lon_deg, lat_deg, h_m) -> tuple[np.ndarray, np.ndarray]:
         """ENU position and its Jacobian with respect to (lon_deg, lat_deg, h_m).
@@ -454,7 +590,7 @@ class LocalFrame:
         lon_deg, lat_deg : array_like
             Longitude and geodetic latitude, degrees.
         h_m : array_like
-            Height above the WGS84 ellipsoid, metres. Broadcast to (...).
+            Height above the frame's ellipsoid, metres. Broadcast to (...).
 
         Returns
         -------
@@ -473,10 +609,10 @@ class LocalFrame:
         vanishes (to ~1e-11 m/deg).
         """
         lon, lat, h = _geodetic_inputs(lon_deg, lat_deg, h_m)
-        p_enu = self._ecef2enu(_geodetic2ecef(lon, lat, h))
+        p_enu = self._ecef2enu(_geodetic2ecef(lon, lat, h, self.ellipsoid))
         lam, phi = lon * _DEG, lat * _DEG
         r_p = _enu_rotation_rad(lam, phi)
-        jac = (self.rotation @ np.swapaxes(r_p, -1, -2)) * _scales(phi, h)[..., None, :]
+        jac = (self.rotation @ np.swapaxes(r_p, -1, -2)) * _scales(phi, h, self.ellipsoid)[..., None, :]
         return p_enu, jac
 
     def enu2geodetic_jacobian(self, p_enu) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -502,11 +638,16 @@ class LocalFrame:
         Longitude is singular at the poles: there the first row is huge
         (~1e11 deg/m) rather than infinite, since cos(radians(90)) ~ 6e-17.
         """
-        lon, lat, h = _ecef2geodetic(self._enu2ecef(_points("p_enu", p_enu)))
+        lon, lat, h = _ecef2geodetic(self._enu2ecef(_points("p_enu", p_enu)), self.ellipsoid)
         lam, phi = lon * _DEG, lat * _DEG
         r_p = _enu_rotation_rad(lam, phi)
-        jac = (r_p @ self.rotation.T) / _scales(phi, h)[..., :, None]
+        jac = (r_p @ self.rotation.T) / _scales(phi, h, self.ellipsoid)[..., :, None]
         return lon, lat, h, jac
+
+    @classmethod
+    def from_dict(cls, d, where: str = "frame") -> "LocalFrame":
+        """Inverse of `to_dict`; ValueError naming ``where`` and the field (see `frame_from_dict`)."""
+        return frame_from_dict(d, where)
 
     # Unvalidated kernels shared by the methods above.
     def _ecef2enu(self, p_ecef: np.ndarray) -> np.ndarray:
@@ -514,3 +655,34 @@ class LocalFrame:
 
     def _enu2ecef(self, p_enu: np.ndarray) -> np.ndarray:
         return p_enu @ self.rotation + self.origin_ecef
+
+
+def frame_from_dict(d, where: str = "frame") -> LocalFrame:
+    """A `LocalFrame` from its JSON form {"lon_deg", "lat_deg", "h_m"[, "ellipsoid"]}.
+
+    Raises
+    ------
+    ValueError
+        Not an object, a missing, unknown or non-numeric field, a latitude
+        beyond 90 degrees, a bad ellipsoid; the message names ``where`` and
+        the field.
+    """
+    if not isinstance(d, dict):
+        raise ValueError(f"`{where}` must be a JSON object with lon_deg, lat_deg, h_m, got {type(d).__name__}")
+    bad = sorted(set(d) - {"lon_deg", "lat_deg", "h_m", "ellipsoid"})
+    if bad:
+        raise ValueError(f"`{where}` has unknown field(s) {bad}; expected lon_deg, lat_deg, h_m and optionally "
+                         "ellipsoid")
+    vals = []
+    for k in ("lon_deg", "lat_deg", "h_m"):
+        if k not in d:
+            raise ValueError(f"`{where}` lacks `{k}`")
+        v = d[k]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+            raise ValueError(f"`{where}.{k}` must be a finite number, got {v!r}")
+        vals.append(float(v))
+    ell = WGS84 if d.get("ellipsoid") is None else Ellipsoid.from_dict(d["ellipsoid"], f"{where}.ellipsoid")
+    try:
+        return LocalFrame(*vals, ell)
+    except ValueError as exc:
+        raise ValueError(f"`{where}`: {exc}") from None

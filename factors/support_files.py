@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from .frame import DISTORTION_DIRECTIONS, IDEAL_TO_OBSERVED, FrameCamera, FrameIO
-from .geodesy import LocalFrame
+from .geodesy import LocalFrame, frame_from_dict
 from .pushbroom import EO_ELEMENTS, LinearArrayIO, PolynomialEO, PushbroomCamera
 
 __all__ = ["CAMERA_FORMAT", "camera_to_dict", "camera_from_dict", "write_camera", "read_camera"]
@@ -71,7 +71,7 @@ def _frame_dict(frame: LocalFrame | None):
         return None
     if not isinstance(frame, LocalFrame):
         raise TypeError(f"`frame` must be a LocalFrame or None, got {type(frame).__name__}")
-    return {"lon_deg": float(frame.lon_deg), "lat_deg": float(frame.lat_deg), "h_m": float(frame.h_m)}
+    return frame.to_dict()
 
 
 def camera_to_dict(camera, frame: LocalFrame | None = None) -> dict:
@@ -183,8 +183,7 @@ def camera_from_dict(d: dict, where: str = "camera"):
     fr = d.get("frame")
     frame = None
     if fr is not None:
-        frame = LocalFrame(*(_number(_get(fr, k, f"{where}.frame"), f"{where}.frame.{k}")
-                             for k in ("lon_deg", "lat_deg", "h_m")))
+        frame = frame_from_dict(fr, f"{where}.frame")
     if kind == "frame":
         fields = _io_fields(d, _FRAME_IO_FIELDS, where, optional=(_DIRECTION_FIELD,))
         io = FrameIO(**fields, distortion_direction=_distortion_direction(d, where))

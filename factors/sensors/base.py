@@ -201,6 +201,13 @@ class SensorBase:
     sigma_keywords: Mapping = {}
     support_suffix: ClassVar[str] = ".json"
 
+    def _require_wgs84(self, what: str) -> None:
+        """ValueError unless the frame is on WGS84 (models defined on the Earth's ellipsoid)."""
+        ell = getattr(self.frame, "ellipsoid", None)
+        if ell is not None and not ell.is_wgs84:
+            raise ValueError(f"a {what} is defined on WGS84, but the frame is on {ell.label()} "
+                             f"(a = {ell.a_m:.0f} m, b = {ell.b_m:.0f} m): one estimation cannot mix bodies")
+
     # ------------------------------------------------------------ parameters
     def with_params(self, params=None, io_params=None):
         """A copy at other parameter values (arrays of ``param_names`` / ``io_names`` length)."""

@@ -209,8 +209,18 @@ class CSMLineScanner:
 
     def _sensor(self, t):
         """Adjusted sensor positions (n, 3) m and camera-to-body matrices C2B . A (n, 3, 3)."""
-        p = self.params
+        return self._adjusted(self.params, t, *self._nominal(t))
+
+    def _nominal(self, t):
+        """The unadjusted state at times t (s): positions, velocities (n, 3) and camera-to-body
+        matrices (n, 3, 3); what the parameters act on (`_adjusted`)."""
         P, V = self._nominal_state(t)
+        q = lagrange(self.quaternions_xyzw, self.t0_quat, self.dt_quat, t)
+        return P, V, qmatrix(np.roll(q, 1, axis=1))  # (x, y, z, w) -> [w, x, y, z]
+
+    def _adjusted(self, p, t, P, V, R):
+        """Positions and rotations of the nominal state (P, V, R) at times t adjusted by the 16
+        parameters ``p``."""
         if np.any(p[:6]):
             r = P / np.linalg.norm(P, axis=1, keepdims=True)
             c = np.cross(P, V)
@@ -219,8 +229,6 @@ class CSMLineScanner:
             tau = (t - self.t0_ephem)[:, None]
             d = p[:3] + p[3:6] / self.half_time_s * tau
             P = P + d[:, :1] * i + d[:, 1:2] * c + d[:, 2:3] * r
-        q = lagrange(self.quaternions_xyzw, self.t0_quat, self.dt_quat, t)
-        R = qmatrix(np.roll(q, 1, axis=1))  # (x, y, z, w) -> [w, x, y, z]
         if np.any(p[6:15]):
             n = (t - self.t0_quat) / self.half_time_s
             om = (p[6] + p[9] * n + p[12] * n * n) / self.flying_height_m
@@ -289,9 +297,12 @@ class CSMLineScanner:
 
     def _detector_error(self, G, line):
         """Detector-line error (image lines) and image sample of ground G (n, 3) at image lines."""
-        P, R = self._sensor(self.image_time(line))
+        return self._camera_error(G, *self._sensor(self.image_time(line)), self.params[15])
+
+    def _camera_error(self, G, P, R, focal_bias):
+        """Detector-line error and sample of ground G seen from positions P with rotations R."""
         c = np.einsum("nji,nj->ni", R, G - P)
-        f = self.focal_mm + self.params[15]
+        f = self.focal_mm + focal_bias
         xd, yd = self.distortion.apply(f * c[:, 0] / c[:, 2], f * c[:, 1] / c[:, 2])
         e, sample = detector_pixel(self, xd, yd)
         return e, sample

@@ -16,6 +16,8 @@ kind           adapter (module)
 ``ephemeris``  `EphemerisSensor`: DigitalGlobe ephemeris + quaternions, 23
                corrections (`ephemeris_sensor`)
 ``orbit``      `OrbitSensor`: Keplerian orbit, 26 parameters (`orbit_sensor`)
+``csm``        `CSMSensor`: usgscsm line scanner (16 parameters) or frame
+               camera (position, rotation), any body (`csm_sensor`)
 =============  ===============================================================
 
 Imports only `factors` modules (never gtsam, never `estimation`).
@@ -32,6 +34,7 @@ from .base import (
     parameter_index,
     partial_sigmas,
 )
+from .csm_sensor import CSMSensor
 from .ephemeris_sensor import EphemerisSensor
 from .frame_sensor import DEFAULT_FRAME_EO_SIGMAS, FrameSensor
 from .orbit_sensor import OrbitSensor
@@ -51,6 +54,7 @@ __all__ = [
     "PushbroomSensor",
     "EphemerisSensor",
     "OrbitSensor",
+    "CSMSensor",
     "DEFAULT_FRAME_EO_SIGMAS",
     "default_pushbroom_eo_sigmas",
     "SENSOR_KINDS",
@@ -109,5 +113,5 @@ def read_sensor(kind: str, path, frame=None, **options):
     return make_sensor(kind, model, use, **options), own
 
 
-for _cls in (RPCSensor, FrameSensor, PushbroomSensor, EphemerisSensor, OrbitSensor):
+for _cls in (RPCSensor, FrameSensor, PushbroomSensor, EphemerisSensor, OrbitSensor, CSMSensor):
     register_sensor(_cls)

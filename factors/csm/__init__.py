@@ -10,6 +10,7 @@ from .frame import FRAME, FRAME_PARAMETER_NAMES, CSMFrame
 from .isd import CSMFormatError
 from .linescan import LINE_SCANNER, PARAMETER_NAMES, CSMLineScanner
 from .reader import read_csm
+from .state import model_state, read_state, write_state
 
 __all__ = [
            "DISTORTION_MODELS",
@@ -22,4 +23,7 @@ __all__ = [
            "CSMLineScanner",
            "Distortion",
            "read_csm",
+           "read_state",
+           "model_state",
+           "write_state",
 ]

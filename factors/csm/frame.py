@@ -88,6 +88,9 @@ class CSMFrame:
     image_identifier: str = ""
     sensor_name: str = ""
     platform_name: str = ""
+    sun_position_m: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
+    focal_epsilon_mm: float = 0.0
+    state: dict | None = dataclasses.field(default=None, repr=False)  # the usgscsm state read, if any
 
     model_name = FRAME
     parameter_names = FRAME_PARAMETER_NAMES
@@ -107,9 +110,11 @@ class CSMFrame:
             jl = f.array("jitter.lineJitterCoefficients", (-1,))
             js = f.array("jitter.sampleJitterCoefficients", (-1,))
             lt = f.array("jitter.lineExposureTimes", (-1,))
+        sun = read_states(f, "sun_position", body, tp[:1])[0][0] if f.has("sun_position") else np.zeros(3)
         return cls(**read_optics(f), center_time=f.number("center_ephemeris_time"),
                    params=np.concatenate([pos[0], q[1:], q[:1]]), velocity_mps=vel[0],
-                   jitter_line=jl, jitter_sample=js, line_times=lt)
+                   jitter_line=jl, jitter_sample=js, line_times=lt, sun_position_m=sun,
+                   focal_epsilon_mm=f.number("focal_length_model.focal_epsilon", 1.0))  # ALE's default: 1
 
     def with_params(self, params) -> CSMFrame:
         """The same camera with other parameters ((7,): position m, quaternion x, y, z, w)."""

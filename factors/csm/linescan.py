@@ -126,6 +126,10 @@ class CSMLineScanner:
     image_identifier: str = ""
     sensor_name: str = ""
     platform_name: str = ""
+    starting_time: float = np.nan  # ET s, the ISD's starting_ephemeris_time (kept for the model state)
+    sun_positions_m: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
+    sun_velocities_mps: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
+    state: dict | None = dataclasses.field(default=None, repr=False)  # the usgscsm state read, if any
     _guess: np.ndarray | None = None  # the projective first guess of ground_to_image (14,)
 
     model_name = LINE_SCANNER
@@ -148,6 +152,7 @@ class CSMLineScanner:
         M = max(pt.size, 25)
         grid = np.linspace(pt[0], pt[-1], M)
         pos, vel = read_states(f, "instrument_position", body, grid)
+        sun_p, sun_v = read_states(f, "sun_position", body, grid) if f.has("sun_position") else (np.zeros((0, 3)),) * 2
         # the camera-to-body rotation at the union of the sample times, SLERPed onto a uniform grid
         u = np.union1d(sensor.times, body.times)
         merged = qmul(body.time_dependent(u), qconj(sensor.at(u)))
@@ -168,6 +173,8 @@ class CSMLineScanner:
             **read_optics(f), line_scan_rate=rate, center_time=tc,
             t0_ephem=grid[0] - tc, dt_ephem=(grid[-1] - grid[0]) / (M - 1), positions_m=pos, velocities_mps=vel,
             t0_quat=t0q - tc, dt_quat=dtq, quaternions_xyzw=np.roll(qgrid, -1, axis=1),
+            sun_positions_m=sun_p, sun_velocities_mps=sun_v,
+            starting_time=f.number("starting_ephemeris_time", np.nan) if f.has("starting_ephemeris_time") else np.nan,
         )
         return model._with_scales()
 

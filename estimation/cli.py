@@ -1307,6 +1307,9 @@ def _cmd_triangulate(args) -> int:
                        + (f" ({exc.filename})" if exc.filename and str(exc.filename) != str(args.block) else "")) from exc
     except (ValueError, KeyError, TypeError) as exc:
         raise CLIError(_about(args.block, exc)) from exc
+    if args.write_rpc and not block.frame.ellipsoid.is_wgs84:
+        raise CLIError(f"{args.block}: --write-rpc: RPCs are defined on WGS84, but this block is on "
+                       f"{_body(block.frame)}: leave out --write-rpc")
     final = Path(args.out)
     inputs = [args.block, *(im.source for im in block.images if im.source)]
     say = _progress(args)
@@ -1440,8 +1443,9 @@ def _triangulate_into(args, block, r, out, final, said) -> int:
     sections = [_warnings_section(warnings), _variance_section(r), _parameter_section(r), _prior_dominated_section(r),
                 _models_section(refined), _rejected_section(rejected, dropped),
                 {"title": "Heights", "note": f"Input point heights: {_block_datum(args.block)} (converted on reading). "
-                 "Every height written (points.csv h_m, the adjusted models) is in metres above the WGS84 "
-                 "ellipsoid."}]
+                 "Every height written (points.csv h_m, the adjusted models) is in metres above the "
+                 f"{_body(r.frame)} ellipsoid." + ("" if r.frame.ellipsoid.is_wgs84 else
+                                                   " No points.geojson: GeoJSON coordinates are WGS84 (RFC 7946).")}]
     rep = accuracy_report(
         title=f"sensorgraph triangulation of {Path(args.block).name}",
         check=r.check, residuals_px=r.observations.residual_px[used], image_index=obs.image[used],
@@ -1465,7 +1469,7 @@ def _triangulate_into(args, block, r, out, final, said) -> int:
                                                "located"},
                "vertical_datum": {"input": _block_datum(args.block),
                                   "outputs": "ellipsoid (points.csv h_m and every height of this report: metres "
-                                             "above the WGS84 ellipsoid)"}},
+                                             f"above the {_body(r.frame)} ellipsoid)"}},
     )
     paths = write_report(rep, out)
     unloc, unver = set(r.unlocatable_points), set(r.unverifiable_points)
@@ -1493,7 +1497,8 @@ def _triangulate_into(args, block, r, out, final, said) -> int:
                  "reliability_nees": rel[i], "flag": flags[i]}
         feats.append({"type": "Feature", "properties": props,
                       "geometry": {"type": "Point", "coordinates": r.points_lon_lat_h[i]} if ok else None})
-    (out / "points.geojson").write_text(json_text({"type": "FeatureCollection", "features": feats}))
+    if r.frame.ellipsoid.is_wgs84:  # GeoJSON is WGS84 by definition (RFC 7946)
+        (out / "points.geojson").write_text(json_text({"type": "FeatureCollection", "features": feats}))
     said.out(to_markdown(rep))
     for w in warnings:
         said.err(f"sensorgraph: warning: {w}")
@@ -1503,6 +1508,12 @@ def _triangulate_into(args, block, r, out, final, said) -> int:
                 else "")
              + f"; report written to {(final / Path(paths['html']).name).resolve()}")
     return 1 if any(w.startswith(FLAGS) for w in warnings) else 0
+
+
+def _body(frame) -> str:
+    """The name of a frame's ellipsoid for messages ("WGS84", "Mars", ...)."""
+    ell = frame.ellipsoid
+    return "WGS84" if ell.is_wgs84 else ell.label()
 
 
 def block_sigma_implicit(path) -> bool:
@@ -1804,10 +1815,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     a = sub.add_parser(
         "triangulate",
-        help="multi-sensor block adjustment (RPC, frame, pushbroom, ephemeris, orbit) with blunder detection "
+        help="multi-sensor block adjustment (RPC, frame, pushbroom, ephemeris, orbit, usgscsm) with blunder detection "
         "and a report",
         description="Reads a block file (JSON, format sensorgraph-block/2 or /1: images with their sensor kind "
-        "(rpc, frame, pushbroom, ephemeris, orbit), models and adjustable parameters, points (gcp/check/tie) and "
+        "(rpc, frame, pushbroom, ephemeris, orbit, csm: usgscsm ISDs or model states, any body), models and "
+        "adjustable parameters, points (gcp/check/tie) and "
         "image measurements; see estimation.triangulation), adjusts it in one GTSAM problem with a robust start "
         "and data snooping, and writes the adjusted models in their support formats (DIR/models), points.csv, "
         "and the accuracy report (report.html/json/md and figures) with the corrections per image and the "

@@ -764,6 +764,12 @@ def read_block(path, *, default_sigma_px: float = 1.0) -> Block:
     ll = np.array(ll, dtype=float).reshape(-1, 3)
     sel = np.array(egm96, dtype=bool)
     if sel.any():
+        body = frame.ellipsoid if frame is not None else _probe_frame(SENSOR_KINDS[images[0].sensor],
+                                                                      images[0].model).ellipsoid
+        if not body.is_wgs84:
+            first = ids[int(np.flatnonzero(sel)[0])]
+            raise ValueError(f"{where}: point {first!r}: egm96 heights are the Earth's geoid, but the block is on "
+                             f"{body.label()}: give heights above its ellipsoid")
         try:
             ll[sel, 2] = to_ellipsoidal(ll[sel, 0], ll[sel, 1], ll[sel, 2], "egm96")
         except ValueError as exc:
@@ -2056,6 +2062,9 @@ class TriangulationResult:
 
         from .fitting import regenerate_rpc
 
+        if rpc and not self.frame.ellipsoid.is_wgs84:
+            raise ValueError(f"RPCs are defined on WGS84; this block is on {self.frame.ellipsoid.label()}: "
+                             "write the adjusted models without regenerated RPCs")
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
         if h_range_m is None:
@@ -2069,7 +2078,9 @@ class TriangulationResult:
             sn = im.sensor_model
             paths = []
             if sn is not None and sn.model is not None:
-                paths.append(sn.write(d / f"{im.id}{sn.support_suffix}"))
+                target = d / f"{im.id}{sn.support_suffix}"
+                with_cov = getattr(sn, "write_adjusted", None)  # formats that hold a covariance (usgscsm states)
+                paths.append(with_cov(target, im.cov) if with_cov is not None else sn.write(target))
             else:
                 p = d / f"{im.id}_rpc.txt"
                 write_rpc_txt(im.model, p)

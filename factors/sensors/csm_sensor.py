@@ -230,9 +230,46 @@ class CSMSensor(SensorBase):
         return self.camera.with_params(np.r_[v[:3], _rotvec_quat(self.camera.params[3:], v[3:])])
 
     def write(self, path) -> Path:
+        """The camera at the current parameters as a usgscsm model state (`factors.csm.write_state`)."""
         from ..csm.state import write_state
 
         return write_state(self.model, path)
+
+    def write_adjusted(self, path, cov) -> Path:
+        """`write` with the covariance of the free parameters ``cov`` (k, k) in the state, in
+        usgscsm's parameters (frame: position and quaternion, the rotation vector's covariance
+        propagated through d q / d rotvec); the parameters held fixed keep the state's (or
+        usgscsm's default) variances, uncorrelated."""
+        from ..csm.state import model_state, write_state
+
+        import json
+
+        cov = np.asarray(cov, float)
+        k = self._idx.size
+        if cov.shape != (k, k):
+            raise ValueError(f"`cov` must be ({k}, {k}), got {cov.shape}")
+        base = json.loads(model_state(self.model).partition("\n")[2])
+        key, n = ("m_covariance", 16) if self.is_line_scanner else ("m_currentParameterCovariance", 7)
+        full = np.array(base[key], float).reshape(n, n)
+        if self.is_line_scanner:
+            T = np.eye(16)[:, self._idx]  # (16, k)
+        else:
+            v = self.full_params
+            T6 = np.eye(6)[:, self._idx]
+            J = np.zeros((7, 6))
+            J[:3, :3] = np.eye(3)
+            for j in range(3):
+                d = np.zeros(3)
+                d[j] = _H_ROT_RAD
+                q1 = _rotvec_quat(self.camera.params[3:], v[3:] + d)
+                q0 = _rotvec_quat(self.camera.params[3:], v[3:] - d)
+                J[3:, 3 + j] = (q1 - q0) / (2 * _H_ROT_RAD)
+            T = J @ T6
+        touched = np.any(T != 0, axis=1)
+        full[touched, :] = 0.0
+        full[:, touched] = 0.0
+        full += T @ cov @ T.T
+        return write_state(self.model, path, covariance=full)
 
     # ------------------------------------------------------------ projection
     @cached_property

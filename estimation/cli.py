@@ -18,7 +18,9 @@ Subcommands so far::
     sensorgraph study NAME [...]              a study or benchmark
 
 Units: lon/lat in degrees (WGS84), h in metres above the WGS84 ellipsoid,
-col/row in pixels with (0, 0) the centre of the top-left pixel (RPC00B).
+col/row in pixels with (0, 0) the centre of the top-left pixel (RPC00B). A
+block of usgscsm cameras of another body (``triangulate``) is on that body's
+ellipsoid, named in its frame and in every report.
 Ground control may give heights above the EGM96 geoid instead (``refine
 --vertical-datum egm96``, or a ``datum`` column per point); they are turned
 into ellipsoidal heights (h = H + N, `factors.geoid`) as soon as they are

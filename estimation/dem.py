@@ -973,6 +973,10 @@ def locate_on_dem(
         raise TypeError(f"`sensor` must be a factors.sensors.Sensor or an RPCModel, got {type(sensor).__name__}")
     if not isinstance(dem, DEM):
         raise TypeError(f"`dem` must be a DEM (estimation.dem.read_dem), got {type(dem).__name__}")
+    ell = getattr(sensor.frame, "ellipsoid", None)
+    if ell is not None and not ell.is_wgs84:
+        raise ValueError(f"DEMs are read as the Earth's (WGS84 or EGM96 heights); the sensor is on {ell.label()}: "
+                         "positioning on another body's DEM is not supported yet")
     try:
         c, r = (np.asarray(a, dtype=float).reshape(-1) for a in np.broadcast_arrays(col, row))
     except ValueError:

@@ -3,7 +3,9 @@
 Conventions
 -----------
 =============  ===============================================================
-ground         (lon, lat, h): degrees (WGS84), metres above the WGS84 ellipsoid
+ground         (lon, lat, h): degrees (WGS84), metres above the WGS84 ellipsoid;
+               another body's ellipsoid where a frame says so (`Ellipsoid`:
+               usgscsm cameras of Mars, the Moon, Vesta, `factors.csm`)
 image          (col, row) pixels; col = sample (right), row = line (down);
                (0, 0) is the centre of the top-left pixel (RPC00B); image mm
                (frame, pushbroom): x right / along track, y up / across

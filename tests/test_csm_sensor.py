@@ -221,3 +221,47 @@ def test_default_prior_sigmas_follow_the_keywords():
         s.prior_sigmas(angle_rad=1.0)
     fr = read_csm(DATA / "dawnfc_radtan.json")
     assert CSMSensor(fr, CSMSensor.default_frame(fr)).prior_sigmas().tolist() == [100.0] * 3 + [1e-3] * 3
+
+
+# ------------------------------------------------------------------ in the estimation layer
+@pytest.mark.parametrize("isd, free", [("dawnfc_radtan", None),
+                                       ("ctxLineScan", ("it_pos_bias", "ct_pos_bias", "omega_bias", "kappa_bias"))])
+def test_resection_recovers_a_csm_camera_within_its_covariance(isd, free):
+    """`estimation.resect_sensor` (GTSAM) on a usgscsm camera of Vesta or Mars, trials with
+    the truth drawn from the prior and 15 GCPs at 0.3 px (25 trials); the NEES of the free parameters
+    averages its dof within the 99 % band."""
+    from scipy import stats
+
+    from estimation.sensor_resection import resect_sensor
+
+    cam = read_csm(DATA / f"{isd}.json")
+    nominal = CSMSensor(cam, CSMSensor.default_frame(cam), free=free)
+    rng = np.random.default_rng(11)
+    sig = nominal.prior_sigmas()
+    nees = []
+    for _ in range(25):
+        truth = nominal.with_params(nominal.params + sig * rng.standard_normal(sig.size))
+        c, r, h = _image_points(truth, 30, seed=int(rng.integers(1 << 30)))
+        c, r, h = c[:15], r[:15], h[:15]
+        p, st = truth.localize(c, r, h)
+        assert (st == 0).all()
+        res = resect_sensor(nominal, p, c + 0.3 * rng.standard_normal(c.size), r + 0.3 * rng.standard_normal(c.size),
+                            sigma_px=0.3)
+        e = res.params - truth.params
+        nees.append(e @ np.linalg.solve(res.cov, e))
+    lo, hi = stats.chi2.ppf([0.005, 0.995], 25 * sig.size) / 25
+    assert lo <= np.mean(nees) <= hi, (np.mean(nees), lo, hi)
+
+
+def test_dem_positioning_refuses_a_camera_of_another_body():
+    """DEMs are read as the Earth's (WGS84/EGM96 heights): a Mars camera is refused by name
+    rather than intersected with a DEM whose coordinates mean something else."""
+    from estimation.dem import DEM, locate_on_dem
+
+    cam = read_csm(DATA / "ctxLineScan.json")
+    s = CSMSensor(cam, CSMSensor.default_frame(cam))
+    from affine import Affine
+
+    dem = DEM(np.zeros((4, 4)), Affine(0.01, 0, 77.2, 0, -0.01, 17.9), "EPSG:4326")
+    with pytest.raises(ValueError, match="the sensor is on Mars"):
+        locate_on_dem(s, [100.0], [100.0], dem, dem_sigma_m=1.0)

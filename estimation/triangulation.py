@@ -413,7 +413,12 @@ class Block:
             object.__setattr__(self, "frame", default(images[0].model))
         elif not isinstance(self.frame, LocalFrame):
             raise TypeError(f"`frame` must be a LocalFrame, got {type(self.frame).__name__}")
-        sensors = [im.make_sensor(self.frame) for im in images]
+        sensors = []
+        for im in images:
+            try:
+                sensors.append(im.make_sensor(self.frame))
+            except ValueError as exc:  # e.g. a camera of another body than the frame's
+                raise ValueError(f"image {im.id!r}: {exc}") from None
         for g in groups:
             members = [m for m, im in enumerate(images) if im.io_group == g.name]
             if not members:

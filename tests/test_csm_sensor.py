@@ -207,7 +207,7 @@ def test_one_estimation_cannot_mix_bodies():
     with pytest.raises(ValueError, match="camera is on Mars .* frame on WGS84"):
         CSMSensor(ctx, LocalFrame(77.3, 17.9, 0.0))
     rpc = read_rpc(rpc_path("s2p_phr1a_calanques1_RPC.XML"))
-    with pytest.raises(ValueError, match="RPC is defined on WGS84, but the frame is on Mars"):
+    with pytest.raises(ValueError, match="an RPC is defined on WGS84, but the frame is on Mars"):
         make_sensor("rpc", rpc, LocalFrame(5.5, 43.3, 0.0, MARS))
     assert isinstance(make_sensor("rpc", rpc, LocalFrame(5.5, 43.3, 0.0)), RPCSensor)
 

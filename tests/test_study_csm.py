@@ -93,3 +93,16 @@ def test_the_command_line_adjusts_a_csm_block_and_writes_usgscsm_states(tmp_path
     # RPCs are WGS84 models: regenerating them for Mars is refused before any work
     assert main(["triangulate", str(tmp_path / "ctx.json"), "--out", str(tmp_path / "o2"), "--write-rpc"]) == 2
     assert not (tmp_path / "o2").exists()
+
+
+def test_a_block_mixing_bodies_is_refused_naming_the_image():
+    from estimation.triangulation import Block, BlockImage
+    from factors import read_rpc
+    from tests.conftest import rpc_path
+
+    first, second, frame = ctx_stereo_pair()
+    sc = simulate_csm_block(np.random.default_rng(0), [first, second], frame, n_tie=10)
+    rpc = read_rpc(rpc_path("s2p_phr1a_calanques1_RPC.XML"))
+    images = sc.block.images[:1] + (BlockImage("pleiades", "rpc", rpc),)
+    with pytest.raises(ValueError, match="image 'pleiades': an RPC is defined on WGS84, but the frame is on Mars"):
+        Block(images, sc.block.points, sc.block.observations, frame=frame)

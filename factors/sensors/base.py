@@ -205,7 +205,7 @@ class SensorBase:
         """ValueError unless the frame is on WGS84 (models defined on the Earth's ellipsoid)."""
         ell = getattr(self.frame, "ellipsoid", None)
         if ell is not None and not ell.is_wgs84:
-            raise ValueError(f"a {what} is defined on WGS84, but the frame is on {ell.label()} "
+            raise ValueError(f"{what} is defined on WGS84, but the frame is on {ell.label()} "
                              f"(a = {ell.a_m:.0f} m, b = {ell.b_m:.0f} m): one estimation cannot mix bodies")
 
     # ------------------------------------------------------------ parameters

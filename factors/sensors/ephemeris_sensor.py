@@ -147,7 +147,7 @@ class EphemerisSensor(SensorBase):
     io_params: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def __post_init__(self):
-        self._require_wgs84("DigitalGlobe ephemeris model")
+        self._require_wgs84("a DigitalGlobe ephemeris model")
         if not isinstance(self.ephemeris, EphemerisModel):
             raise TypeError(f"`ephemeris` must be an EphemerisModel, got {type(self.ephemeris).__name__}")
         if not isinstance(self.frame, LocalFrame):

@@ -105,7 +105,7 @@ class OrbitSensor(SensorBase):
     solver_options: dict = None
 
     def __post_init__(self):
-        self._require_wgs84("Keplerian orbit model")
+        self._require_wgs84("a Keplerian orbit model")
         if not isinstance(self.orbit, OrbitalPushbroom):
             raise TypeError(f"`orbit` must be an OrbitalPushbroom, got {type(self.orbit).__name__}")
         if not isinstance(self.frame, LocalFrame):

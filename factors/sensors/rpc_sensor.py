@@ -70,7 +70,7 @@ class RPCSensor(SensorBase):
     domain_margin: float = 1.0
 
     def __post_init__(self):
-        self._require_wgs84("RPC")
+        self._require_wgs84("an RPC")
         if not isinstance(self.rpc, RPCModel):
             raise TypeError(f"`rpc` must be an RPCModel, got {type(self.rpc).__name__}")
         idx = compensation_indices(self.form)  # ValueError for an unknown form

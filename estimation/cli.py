@@ -35,6 +35,7 @@ import contextlib
 import csv
 import json
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -46,6 +47,7 @@ __all__ = ["main"]
 from .cli_output import (
     CLIError,
     CommandFailed,
+    check_misspelt_columns,
     atomic_file,
     atomic_path,
     json_text,
@@ -132,7 +134,9 @@ def _cmd_info(args) -> int:
         print(f"negative scales {', '.join(negative)}: valid, but unusual (the axis runs backwards)")
     print(f"image box       col {m.samp_off:.3f} ±{abs(m.samp_scale):.3f} px, row {m.line_off:.3f} ±{abs(m.line_scale):.3f} px "
           "((0, 0) = centre of the top-left pixel)")
-    print(f"err_bias/rand   {m.err_bias} / {m.err_rand} m")
+    eb = "not given" if m.err_bias is None else f"{m.err_bias} m"
+    er = "not given" if m.err_rand is None else f"{m.err_rand} m"
+    print(f"err_bias/rand   {eb} / {er}")
     print(f"approx. inverse {'yes (vendor image-to-ground polynomials)' if m.inverse is not None else 'no'}")
     return 0
 
@@ -163,6 +167,10 @@ def _cmd_check(args) -> int:
         lon_a, lat_a = m.inverse.localize(col[ok], row[ok], h[ok])
         d_m = 111_320.0 * np.hypot((lon_a - r.lon_deg[ok]) * np.cos(np.radians(lat_a)), lat_a - r.lat_deg[ok])
         print(f"vendor inverse  differs from the exact inverse by max {d_m.max():.3f} m")
+    if ok.any() and err.max() > args.tol_px:
+        print(f"sensorgraph: the round trip (max {err.max():.3e} px) exceeds --tol-px {args.tol_px:g}: below about "
+              "1e-9 px a localisation meets float64 rounding, not the model", file=sys.stderr)
+        return 1
     return 0 if ok.all() else 1
 
 
@@ -345,7 +353,7 @@ def _read_measurements(path: str, n_images: int):
     `refine` (``point_id, col_px_0, row_px_0, col_px_1, ...``) is read too."""
     need = ("point_id", "image", "col_px", "row_px")
     with text_stream(path) as f:
-        reader = StrictDictReader(f, path, known=(*need, "sigma_px", *_wide_columns(n_images)))
+        reader = StrictDictReader(f, path, known=(*need, "id", "sigma_px", *_wide_columns(n_images)))
         if reader.fieldnames is None:
             raise CLIError(f"{path}: empty file, expected a header with {', '.join(need)}[, sigma_px]")
         wide = [n for n in reader.fieldnames if n.startswith(("col_px_", "row_px_"))]
@@ -393,15 +401,16 @@ def _read_measurements(path: str, n_images: int):
 def _read_wide_measurements(path, reader, n_images):
     """`_read_measurements` for the wide layout (as `refine` reads): ``point_id``, then
     ``col_px_k, row_px_k`` per image k (empty where not seen) and optionally ``sigma_px``."""
-    if "point_id" not in reader.fieldnames:
-        raise CLIError(f"{path}: line 1: missing column point_id; header is {', '.join(reader.fieldnames)}")
+    id_col = next((c for c in ID_COLUMNS if c in reader.fieldnames), None)  # point_id, or refine's id
+    if id_col is None:
+        raise CLIError(f"{path}: line 1: missing column point_id (or id); header is {', '.join(reader.fieldnames)}")
     _check_measurement_columns(path, reader.fieldnames, n_images)
     has_sigma = "sigma_px" in reader.fieldnames
     ids, cols, rows, sigs = [], [], [], []
     seen = {}
     for rec in reader:
         ln = reader.line_num
-        pid = _point_id(path, ln, rec, "point_id")
+        pid = _point_id(path, ln, rec, id_col)
         if pid in seen:
             raise CLIError(f"{path}: line {ln}: point {pid!r} is given twice (also line {seen[pid]})")
         seen[pid] = ln
@@ -508,10 +517,14 @@ def _cmd_intersect(args) -> int:
                             for n, v in cols.items()])
     bad = int((r.status != 0).sum())
     heights = "h_m above the WGS84 ellipsoid" + ("; H_egm96_m above the EGM96 geoid" if out_datum == "egm96" else "")
-    print(f"intersected {len(ids) - bad} of {len(ids)} point(s); a-posteriori variance factor "
-          f"{r.variance_factor:.3f} (1 when the pixel sigmas are right; {vf_pool:.3g} over the {pool_dof} degrees of "
-          f"freedom of the unflagged points, which scales the sigma_*_post_m columns); covariances in m^2 (a priori), "
-          f"east/north/up at each point; {heights}", file=sys.stderr)
+    pooled = (f"{vf_pool:.3g} over the {pool_dof} degrees of freedom of the unflagged points, which scales the "
+              "sigma_*_post_m columns" if np.isfinite(vf_pool) and pool_dof > 0 else
+              f"the unflagged points have {pool_dof} degrees of freedom: too few to scale the sigma_*_post_m columns, "
+              "left empty")
+    vf = f"{r.variance_factor:.3f}" if np.isfinite(r.variance_factor) else "not estimable (no redundancy)"
+    print(f"intersected {len(ids) - bad} of {len(ids)} point(s); a-posteriori variance factor {vf} (1 when the "
+          f"pixel sigmas are right; {pooled}); covariances in m^2 (a priori), east/north/up at each point; {heights}",
+          file=sys.stderr)
     if flagged.any():
         worst = np.flatnonzero(flagged)[np.argsort(pv[flagged])][:5]
         print(f"sensorgraph: warning: {int(flagged.sum())} point(s) fail the chi-square test of their residuals "
@@ -539,7 +552,8 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
     col_px, row_px``. GeoJSON: Point features [lon, lat, h] whose
     properties carry ``ji`` = [col, row] (one image; orthority's convention,
     pixel centres) or ``images`` = {"k": [col, row], ...}, optionally ``id``,
-    ``role``, ``sigmas_enu_m``, ``sigma_px`` and ``datum``.
+    ``role``, ``sigmas_enu_m`` (or ``sigma_e_m``, ``sigma_n_m``, ``sigma_u_m`` as in the CSV),
+    ``sigma_px`` and ``datum``.
 
     Measurement sigmas (pixels, the same for col and row): a ``sigma_px`` column
     (CSV) or property (GeoJSON) per point, else the `sigma_px` argument, else
@@ -597,11 +611,15 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
     if p.suffix.lower() in (".geojson", ".json"):
         try:
             doc = json.loads(text)
-            feats = doc["features"]
-            if doc.get("type") != "FeatureCollection" or not isinstance(feats, list):
-                raise ValueError(f"its type is {doc.get('type')!r}")
-        except (ValueError, KeyError, TypeError, AttributeError) as exc:
-            raise CLIError(f"{path}: not a GeoJSON FeatureCollection ({exc})") from exc
+        except ValueError as exc:
+            raise CLIError(f"{path}: not JSON ({exc})") from None
+        if not isinstance(doc, dict) or doc.get("type") != "FeatureCollection":
+            kind = doc.get("type") if isinstance(doc, dict) else type(doc).__name__
+            raise CLIError(f"{path}: not a GeoJSON FeatureCollection (its type is {kind!r})")
+        feats = doc.get("features")
+        if not isinstance(feats, list):
+            raise CLIError(f"{path}: `features` must be a list of Point Features, got "
+                           f"{'nothing' if feats is None else type(feats).__name__}")
         crs_member = doc.get("crs") if isinstance(doc, dict) else None
         if crs_member is not None and "CRS84" not in json.dumps(crs_member) and "4326" not in json.dumps(crs_member):
             raise CLIError(f"{path}: the file declares a `crs` ({json.dumps(crs_member)[:80]}); GeoJSON coordinates "
@@ -619,6 +637,9 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
             except (KeyError, TypeError, ValueError, AttributeError):
                 raise CLIError(f"{where}: must be a Feature whose geometry is a Point with [lon, lat, h]") from None
             pr = f.get("properties") or {}
+            if not isinstance(pr, dict):
+                raise CLIError(f"{where}: `properties` must be an object")
+            _misspelt_properties(where, pr)
             if "ji" in pr and "images" in pr:
                 raise CLIError(f"{where}: properties give both `ji` and `images`: give one")
             imgs = pr.get("images") or ({"0": pr["ji"]} if "ji" in pr else None)
@@ -631,10 +652,20 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
                 obs = {int(k): (float(v[0]), float(v[1])) for k, v in imgs.items()}
             except (TypeError, ValueError, IndexError):
                 raise CLIError(f"{where}: image measurements must be [col, row] pixel pairs") from None
+            if not all(np.isfinite(cr).all() for cr in obs.values()):
+                raise CLIError(f"{where}: point {pr.get('id', n)!r}: image measurements must be finite pixels, got "
+                               f"{imgs}")
+            csv_sig = [c for c in ("sigma_e_m", "sigma_n_m", "sigma_u_m") if c in pr]
+            if csv_sig and "sigmas_enu_m" in pr:
+                raise CLIError(f"{where}: properties give both `sigmas_enu_m` and {', '.join(csv_sig)}: give one")
+            if csv_sig and len(csv_sig) < 3:
+                raise CLIError(f"{where}: property {', '.join(csv_sig)} without the others: give sigma_e_m, "
+                               "sigma_n_m and sigma_u_m together (metres), or sigmas_enu_m = [e, n, u]")
             ids.append(str(pr.get("id", n)))
             ll.append((lon, lat, h))
             datums.append(row_datum(pr.get("datum"), where))
-            sig.append(pr.get("sigmas_enu_m"))
+            sig.append([pr[c] for c in ("sigma_e_m", "sigma_n_m", "sigma_u_m")] if csv_sig
+                       else pr.get("sigmas_enu_m"))
             spx.append(point_sigma(pr.get("sigma_px"), where))
             role.append(pr.get("role", "gcp"))
             meas.append(obs)
@@ -737,6 +768,10 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
         raise CLIError(f"`--sigma-px` must be a positive number of pixels, got {sigma_px!r}")
     fallback = 1.0 if sigma_px is None else float(sigma_px)
     source = "file" if any(v is not None for v in spx) else ("option" if sigma_px is not None else "implicit")
+    empty = [ids[i] for i, obs in enumerate(meas) if not obs]
+    if empty:
+        raise CLIError(f"{path}: point(s) {', '.join(map(repr, empty[:10]))} have no image measurements (every "
+                       "col_px/row_px empty): measure them or leave them out")
     pt, im, c, r, sp = [], [], [], [], []
     for i, obs in enumerate(meas):
         for k, (cc, rr) in sorted(obs.items()):
@@ -807,6 +842,20 @@ def _long_measurement(path, ln, rec, n_images):
     return k, cr
 
 
+GCP_PROPERTIES = ("id", "ji", "images", "role", "datum", "sigma_px", "sigmas_enu_m", "sigma_e_m", "sigma_n_m",
+                  "sigma_u_m")
+"""The GeoJSON GCP properties read; others are kept out of the computation (orthority's files carry more)."""
+
+
+def _misspelt_properties(where, pr) -> None:
+    """Refuse a property that is not read but looks like one that is (as the CSV readers do for columns)."""
+    try:
+        check_misspelt_columns(where, list(pr), GCP_PROPERTIES)
+    except CLIError as exc:
+        raise CLIError(str(exc).replace("line 1: column", "property").replace("columns read", "properties read")) \
+            from None
+
+
 def _crs_transformer(crs: str):
     """A pyproj transformer from ``crs`` to WGS84 longitude, latitude (degrees), x/y order."""
     from pyproj import CRS, Transformer
@@ -816,6 +865,12 @@ def _crs_transformer(crs: str):
         src = CRS.from_user_input(crs)
     except CRSError as exc:
         raise CLIError(f"--crs {crs}: not a coordinate reference system pyproj knows ({exc})") from None
+    if src.is_compound or src.is_vertical or (src.is_geographic and len(src.axis_info) == 3):
+        raise CLIError(f"--crs {crs}: {src.name!r} has a vertical part; --crs takes the horizontal CRS only "
+                       "(e.g. EPSG:32631), and the heights' datum is --vertical-datum (ellipsoid or egm96) or a "
+                       "datum column")
+    if not (src.is_projected or src.is_geographic):
+        raise CLIError(f"--crs {crs}: {src.name!r} is not a horizontal (projected or geographic) CRS")
     return Transformer.from_crs(src, "EPSG:4326", always_xy=True)
 
 
@@ -1016,7 +1071,7 @@ class _Said:
         self.lines.append((sys.stdout, text))
 
     def err(self, text):
-        self.lines.append((sys.stderr, text))
+        self.lines.append((sys.stderr, _cli_words(text)))
 
     def emit(self):
         for stream, text in self.lines:
@@ -1026,9 +1081,35 @@ class _Said:
 MEAS_FLAG_SCALE = 5.0  # measurements this many times noisier than stated (p < 1e-6): a flagged result
 MEAS_FLAG = "the image measurements scatter"
 VF_FLAG = "the adjustment's residuals are"
-FLAGS = ("check points disagree", MEAS_FLAG, VF_FLAG)  # warnings that make the exit status 1
+FLAGS = ("check points disagree", MEAS_FLAG, VF_FLAG, "the GCPs do not move the corrections")  # exit status 1
 MAX_FIT_RMS_PX = 10.0  # GCP residuals after a bias compensation beyond this: not a refinement
 MAX_SIGMA_SCALE = 10.0  # ... when also this many times the measurement sigma
+
+
+PRIOR_HELD_FLAG = "the GCPs do not move the corrections"
+PRIOR_HELD_RATIO = 0.9  # posterior / prior variance above which a correction counts as held by its prior
+
+
+def _prior_held(r, args) -> list:
+    """A flag (exit 1) when every image's corrections stay at their priors: the GCP measurements
+    carry less than a tenth of the prior's information on every correction (a huge --sigma-px),
+    so the "refined" models are the vendor's."""
+    from estimation.degeneracy import prior_dominated_directions
+
+    if r.prior_sigma_px is None or r.cov_params is None:
+        return []
+    M, k = r.prior_sigma_px.shape
+    held = []
+    for m in range(M):
+        C = r.cov_params[m * k:(m + 1) * k, m * k:(m + 1) * k]
+        sig = np.asarray(r.prior_sigma_px[m], float)
+        d = prior_dominated_directions(C, sig, [f"c{j}" for j in range(k)], str(m), max_ratio=PRIOR_HELD_RATIO)
+        if len(d) < int(np.isfinite(sig).sum()):
+            return []  # the GCPs determine some correction of this image
+        held.append(args.rpc[m])
+    return [f"{PRIOR_HELD_FLAG}: every correction of every image keeps more than {PRIOR_HELD_RATIO:.0%} of its "
+            f"prior variance ({', '.join(map(str, held))}): the measurements carry almost no information at their "
+            "stated sigma (--sigma-px or the sigma_px column); the written models are the vendor's"]
 
 
 def _refuse_failed_fit(r, args) -> None:
@@ -1080,6 +1161,7 @@ def _refine_into(args, models, pts, obs, datums, sigma_source, stems, out, final
             report.update(_compensation_report(r, args.rpc))
             warnings += [_image_names(w, args.rpc) for w in r.warnings]
             _refuse_failed_fit(r, args)
+            warnings += _prior_held(r, args)
             meas = next((c for c in r.variance_components if c.group == "image measurements"), None)
             if meas is not None and np.isfinite(meas.factor) and meas.sigma_scale > MEAS_FLAG_SCALE \
                     and meas.p_value < 1e-6:
@@ -1124,6 +1206,11 @@ def _refine_into(args, models, pts, obs, datums, sigma_source, stems, out, final
     if check is None and n_check:
         warnings.append(f"{n_check} check point(s) not evaluated: a check point needs measurements in two or more "
                         "images to be intersected")
+    elif check is not None and len(check.ids) < n_check:
+        seen = set(check.ids)
+        missed = [pid for pid, rl in zip(pts.ids, pts.role) if rl == "check" and pid not in seen]
+        warnings.append(f"{len(missed)} check point(s) not evaluated (measured in fewer than two images): "
+                        f"{', '.join(missed[:10])}" + (" ..." if len(missed) > 10 else ""))
     if check is not None:
         report["check_points"] = {
             "n": len(check.ids), "rmse_enu_m": check.rmse_enu_m.tolist(), "ce90_m": check.ce90_m,
@@ -1134,7 +1221,12 @@ def _refine_into(args, models, pts, obs, datums, sigma_source, stems, out, final
                 if t.joint_nees_dof else
                 _check_flag(t.mean_nees_p_value, len(check.ids), t.mean_nees * 3 * len(check.ids), 3 * len(check.ids)))
         if flag:
+            if flag.startswith("check points disagree"):
+                flag += "; largest per-point NEES (chi-square, 3 dof): " + _worst_check_points(check)
             warnings.append(flag)
+        report["check_points"].update(per_point=[
+            {"id": pid, "error_enu_m": [float(x) for x in e], "nees": float(q)}
+            for pid, e, q in zip(check.ids, check.errors_enu_m, check.nees)])
         report["check_points"].update(
             mean_nees=t.mean_nees, mean_nees_band_95=list(t.mean_nees_band_95), mean_nees_p_value=t.mean_nees_p_value,
             nees_basis=t.basis, joint_nees=None if t.joint_nees_dof == 0 else t.joint_nees,
@@ -1241,7 +1333,19 @@ def _cmd_study(args) -> int:
     except ModuleNotFoundError as exc:
         raise CLIError(f"study {args.name} needs the Python package {exc.name!r}, which is not installed: "
                        "pip install -e \".[test]\" installs every study's dependencies") from None
-    mod.main(args.study_args)
+    rest = list(args.study_args)
+    overwrite = "--overwrite" in rest
+    rest = [a for a in rest if a != "--overwrite"]
+    out = next((rest[i + 1] for i, a in enumerate(rest[:-1]) if a == "--out"), None)
+    out = next((a.split("=", 1)[1] for a in rest if a.startswith("--out=")), out)
+    if out is not None:
+        o = Path(out)
+        if o.exists() and not o.is_dir():
+            raise CLIError(f"--out {out}: is a file, not a folder")
+        if o.is_dir() and any(o.iterdir()) and not overwrite:
+            raise CLIError(f"--out {out}: folder is not empty; give --overwrite to write into it (files of the same "
+                           "name are replaced) or name another folder")
+    mod.main(rest)
     return 0
 
 
@@ -1351,6 +1455,12 @@ MIN_KEPT_FRACTION = 0.5  # an image (or the block) that keeps less of its observ
 CHECK_P_FLAG = 1e-6  # check points this unlikely under their covariances: a flagged result (exit 1)
 
 
+def _worst_check_points(check, k: int = 3) -> str:
+    """The ``k`` check points of largest NEES, named with the value (the suspects)."""
+    order = np.argsort(-np.nan_to_num(np.asarray(check.nees, float), nan=-1.0))[:k]
+    return ", ".join(f"{check.ids[i]} {float(check.nees[i]):.3g}" for i in order)
+
+
 def _check_flag(p_value, n, nees=None, dof=None) -> str | None:
     """The warning for check points whose NEES contradicts their covariances, or None.
 
@@ -1393,6 +1503,11 @@ def _block_result_warnings(r, block) -> list:
         if mine.sum() >= 2 and gone[mine].all():
             out.append(f"GCP {block.points.ids[i]!r}: all {int(mine.sum())} of its measurements were rejected: its "
                        "coordinates (or id) are probably wrong, not its measurements")
+    unseen = [block.points.ids[i] for i in range(len(block.points.ids)) if not np.any(obs.point == i)]
+    if unseen:
+        out.append(f"{len(unseen)} point(s) without any measurement take no part in the adjustment (a GCP among "
+                   f"them controls nothing; points.csv repeats its given coordinates): {', '.join(unseen[:10])}"
+                   + (" ..." if len(unseen) > 10 else ""))
     return out
 
 
@@ -1518,6 +1633,12 @@ def _body(frame) -> str:
     return "WGS84" if ell.is_wgs84 else ell.label()
 
 
+def _public_name(path: str) -> str:
+    """A path with the staging names of `estimation.cli_output` (``.NAME.XXXXXXXX.part``) shown as
+    the output the user named."""
+    return re.sub(r"(^|/)\.([^/]+?)\.[A-Za-z0-9_]{8}\.part(?=/|$)", r"\1\2", path)
+
+
 def block_sigma_implicit(path) -> bool:
     """Whether some observation of a block file has no ``sigma_px`` (it then defaults to 1 px)."""
     try:
@@ -1631,7 +1752,8 @@ _CLI_WORDS = {"`n_layers`": "--layers", "`snooping_alpha`": "--alpha", "`min_ang
               "`regularization`": "--regularization", "`tol_px`": "--tol-px", "`den_tol`": "the denominator tolerance",
               "`rank_rtol`": "the rank tolerance", " (see `domain_margin`)": "",
               "`lat_off`": "LAT_OFF", "`long_off`": "LONG_OFF", "`line_den_coeff`": "LINE_DEN_COEFF",
-              "`samp_den_coeff`": "SAMP_DEN_COEFF", "variance_components='test'": "--variance-components test"}
+              "`samp_den_coeff`": "SAMP_DEN_COEFF", "variance_components='test'": "--variance-components test",
+              "must be None, 'gcv', 'lcurve' or a number >= 0": "must be gcv, lcurve or a number >= 0"}
 
 
 def _cli_words(msg: str) -> str:
@@ -1685,6 +1807,8 @@ _sigma_px = _float_in(*SIGMA_PX_RANGE, f"a number of pixels in {SIGMA_PX_RANGE[0
 _angle_deg = _float_in(0.0, 90.0, "in [0, 90) degrees", open_hi=True)
 _tolerance_px = _float_in(1e-10, 1.0, "in 1e-10..1 pixels")
 _probability = _float_in(0.0, 1.0, "between 0 and 1", open_lo=True, open_hi=True)
+# a significance level: above 0.1 a test rejects a tenth of good observations by design
+_significance = _float_in(0.0, 0.1, "a significance level in (0, 0.1] (0.001 is usual)", open_lo=True)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -1759,7 +1883,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--csv", required=True, help="measurements CSV (see above)")
     a.add_argument("--sigma-px", type=_sigma_px, default=1.0,
                    help="pixel sigma when the CSV has no sigma_px (default 1)")
-    a.add_argument("--alpha", type=_probability, default=0.001,
+    a.add_argument("--alpha", type=_significance, default=0.001,
                    help="significance of the per-point chi-square test of the residuals (default 0.001): points "
                         "that fail it are flagged (column flag) and the exit status is 1")
     a.add_argument("--min-angle-deg", type=_angle_deg, default=1.0,
@@ -1831,8 +1955,8 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--out", required=True, help="output folder")
     a.add_argument("--robust", choices=("huber", "cauchy", "none"), default="huber",
                    help="robust loss of the first stage (default huber)")
-    a.add_argument("--alpha", type=_probability, default=0.001,
-                   help="data-snooping significance level, 0 < alpha < 1 (default 0.001)")
+    a.add_argument("--alpha", type=_significance, default=0.001,
+                   help="data-snooping significance level, 0 < alpha <= 0.1 (default 0.001)")
     a.add_argument("--no-snooping", action="store_true", help="no blunder tests")
     a.add_argument("--write-rpc", action="store_true",
                    help="also write an RPC (_rpc.txt, fitted to the adjusted model, Tao and Hu) for every rigorous "
@@ -1875,7 +1999,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     a = sub.add_parser("study", help="run a study or benchmark by name (options after the name go to it)",
                        description="Studies: " + ", ".join(sorted(STUDIES)) + ". Pass -h after the name for its "
-                       "options, e.g. `sensorgraph study refinement-methods -h`.")
+                       "options, e.g. `sensorgraph study refinement-methods -h`. A study's --out folder must be new or empty "
+                       "unless --overwrite is given.")
     a.add_argument("name", nargs="?", help="study name")
     a.add_argument("study_args", nargs=argparse.REMAINDER, help="options for the study")
     a.set_defaults(func=_cmd_study)
@@ -1942,9 +2067,19 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:
         if args.debug:
             raise
-        where = exc.filename if exc.filename is not None else "standard output or error"
-        print(f"sensorgraph: error: {where}: {exc.strerror or exc}", file=sys.stderr)
-        return EXIT_USAGE
+        import errno
+
+        out = getattr(args, "out", None)
+        full = exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EIO)
+        if exc.filename is not None:
+            where = _public_name(str(exc.filename))
+        elif full and out:
+            where = f"writing {out}"
+        else:
+            where = "standard output or error"
+        print(f"sensorgraph: {'failed' if full else 'error'}: {where}: {exc.strerror or exc}"
+              + (" (nothing was left half-written)" if full else ""), file=sys.stderr)
+        return EXIT_FAILED if full else EXIT_USAGE
     except Exception as exc:  # an internal error: one line, the traceback with --debug
         if args.debug:
             raise

@@ -265,7 +265,8 @@ def staged_folder(out, *, overwrite: bool = False, inputs=(), option: str = "--o
         raise CLIError(f"{option} {out}: is a file, not a folder")
     if o.is_dir() and any(o.iterdir()) and not overwrite:
         raise CLIError(f"{option} {out}: folder is not empty; give --overwrite to write into it (files of the "
-                       "same name are replaced) or name another folder")
+                       "same name are replaced, and those an earlier sensorgraph run wrote there removed) or name "
+                       "another folder")
     if not o.parent.is_dir():
         raise CLIError(f"{option} {out}: folder {o.parent} does not exist")
     try:
@@ -284,8 +285,29 @@ def staged_folder(out, *, overwrite: bool = False, inputs=(), option: str = "--o
         for p, t in zip(files, targets):
             t.parent.mkdir(parents=True, exist_ok=True)
             os.replace(p, t)
+        _replace_manifest(o, [str(p.relative_to(stage)) for p in files])
     finally:
         shutil.rmtree(stage, ignore_errors=True)
+
+
+OUTPUT_MANIFEST = ".sensorgraph_outputs.json"
+"""The list of files the last run wrote into an output folder: with ``--overwrite`` the files an
+earlier run wrote and this one did not (a check-point figure of a run that had check points)
+are removed, so the folder holds one run's outputs; other files are left alone."""
+
+
+def _replace_manifest(folder: Path, written) -> None:
+    m = folder / OUTPUT_MANIFEST
+    try:
+        old = json.loads(m.read_text(encoding="utf-8")) if m.is_file() else []
+    except (OSError, ValueError):
+        old = []
+    keep = set(written)
+    for rel in old if isinstance(old, list) else []:
+        t = folder / str(rel)
+        if str(rel) not in keep and t.is_file() and folder.resolve() in t.resolve().parents:
+            t.unlink()
+    m.write_text(json.dumps(sorted(keep), indent=1) + "\n", encoding="utf-8")
 
 
 def _plain(x):

@@ -746,7 +746,7 @@ def _fit_rational(T, y, *, order, same_den, method, regularization, rank_rtol, i
         ranks = ", ".join(f"`{n}` {i['rank']} of {i['singular_values'].size}" for n, i in zip(sys_names, infos))
         raise RankDeficiencyError(
             f"the control points do not determine the {'order-%d ' % order}RPC: design matrix rank {ranks} "
-            f"(relative singular-value tolerance `rank_rtol`={rank_rtol:g}). Undetermined terms: "
+            f"(relative singular-value tolerance {rank_rtol:g}). Undetermined terms: "
             f"{_describe_terms(undetermined)}. {context}",
             directions,
         )

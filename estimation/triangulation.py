@@ -656,7 +656,7 @@ def read_block(path, *, default_sigma_px: float = 1.0) -> Block:
 
     p = Path(path)
     try:
-        d = json.loads(p.read_text(encoding="utf-8"))
+        d = json.loads(p.read_text(encoding="utf-8-sig"))
     except json.JSONDecodeError as exc:
         raise ValueError(f"{p}: not JSON ({exc})") from None
     where = p.name
@@ -699,7 +699,11 @@ def read_block(path, *, default_sigma_px: float = 1.0) -> Block:
             if frame is None:
                 frame = cam_frame
             elif cam_frame != frame:
-                raise ValueError(f"{w}: the support file's frame {cam_frame} differs from the block's {frame}")
+                def _fr(f):
+                    return (f"lon {f.lon_deg:.9g} deg, lat {f.lat_deg:.9g} deg, h {f.h_m:.6g} m"
+                            + ("" if f.ellipsoid.is_wgs84 else f" on {f.ellipsoid.label()}"))
+                raise ValueError(f"{w}: the support file's frame ({_fr(cam_frame)}) differs from the block's "
+                                 f"({_fr(frame)}): one block, one local frame")
         free = e.get("free")
         if free is not None and (not isinstance(free, list) or not all(isinstance(n, str) for n in free)):
             raise ValueError(f"{w}: `free` must be a list of parameter names, got {free!r}")
@@ -710,6 +714,7 @@ def read_block(path, *, default_sigma_px: float = 1.0) -> Block:
                                      free=None if free is None else tuple(free)))
         except (TypeError, ValueError) as exc:
             raise ValueError(f"{w}: {exc}") from None
+    _distinct_model_files(images, where)
     groups = [IOGroup(name=_need(g, "name", f"{where}: io_groups[{n}]"), free=_need(g, "free", f"{where}: io_groups[{n}]"),
                       prior_sigmas=g.get("prior_sigmas")) for n, g in enumerate(d.get("io_groups") or [])]
     pts = _need(d, "points", where)
@@ -806,6 +811,25 @@ def read_block(path, *, default_sigma_px: float = 1.0) -> Block:
     block = Block(tuple(images), points, obs, tuple(groups), frame, d.get("sigma_defaults") or {})
     _check_pixels_in_images(block, where)
     return block
+
+
+def _distinct_model_files(images, where) -> None:
+    """Refuse two images of a block whose model files are the same file or identical copies: one
+    model for two images makes their rays coincide (a copy under another name, or a path typed twice)."""
+    import hashlib
+
+    seen = {}
+    for im in images:
+        if not im.source:
+            continue
+        try:
+            key = hashlib.sha256(Path(im.source).read_bytes()).hexdigest()
+        except OSError:
+            continue
+        if key in seen:
+            raise ValueError(f"{where}: images {seen[key][0]!r} and {im.id!r} have the same model "
+                             f"({seen[key][1]} and {im.source} are identical): each image needs its own")
+        seen[key] = (im.id, im.source)
 
 
 def _check_pixels_in_images(block, where, margin: float = 0.5) -> None:

@@ -250,9 +250,9 @@ def estimate(solve: Callable, groups: Sequence[str], *, mode: str = "test", max_
             note = (f"not estimable: redundancy {r0[g]:.2g} < {MIN_REDUNDANCY:g} (too few degrees of freedom); "
                     "assumed weights kept")
         elif mode == "off":
-            note = "reported only (mode 'off'); assumed weights kept"
+            note = "reported only, mode off; assumed weights kept"
         elif fixed[g]:
-            note = "reported only (this group is judged by a prior-data conflict test, not reweighted)"
+            note = "reported only: this group is judged by a prior-data conflict test, not reweighted"
         else:
             note = f"consistent with the assumed sigma (p = {p0[g]:.2g} >= {ALPHA}); assumed weights kept"
         comps.append(VarianceComponent(group=str(groups[g]), n_rows=int(n0[g]), redundancy=rg, factor=fg, sd=sd,

@@ -1424,7 +1424,7 @@ def read_ephemeris_json(path) -> EphemerisModel:
     """
     import json
 
-    with open(path, encoding="utf-8") as fh:
+    with open(path, encoding="utf-8-sig") as fh:
         try:
             doc = json.load(fh)
         except json.JSONDecodeError as exc:

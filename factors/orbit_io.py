@@ -141,7 +141,7 @@ def read_orbit_json(path) -> OrbitalPushbroom:
     """
     p = Path(path)
     try:
-        d = json.loads(p.read_text(encoding="utf-8"))
+        d = json.loads(p.read_text(encoding="utf-8-sig"))
     except json.JSONDecodeError as exc:
         raise ValueError(f"{p}: not JSON ({exc})") from None
     return orbit_from_dict(d, where=str(p))

@@ -920,6 +920,12 @@ def _read_gdal_dict(md: Mapping, ctx: _Ctx) -> RPCModel:
         else:
             # GDAL tolerates a trailing unit (copied from _rpc.txt files)
             values[f] = ctx.number(_first_token(v, _unit_kind(f), ctx, name), name)
+    # the informative ground box (not used by the model) must still be a place
+    for name, limit in (("MIN_LAT", 90.0), ("MAX_LAT", 90.0), ("MIN_LONG", 360.0), ("MAX_LONG", 360.0)):
+        if name in md:
+            v = ctx.number(_first_token(md[name], "degree", ctx, name), name)
+            if abs(v) > limit:
+                raise ctx.error(f"{v:g} degrees is beyond +-{limit:g}", name)
     return _build(ctx, values, _GDAL_NAMES)
 
 

@@ -180,6 +180,11 @@ def camera_from_dict(d: dict, where: str = "camera"):
     if fmt != CAMERA_FORMAT:
         raise ValueError(f"`{where}.format` must be {CAMERA_FORMAT!r}, got {fmt!r}")
     kind = _get(d, "kind", where)
+    keys = {"frame": {"format", "kind", "frame", "io", "position_m", "opk_rad"},
+            "pushbroom": {"format", "kind", "frame", "io", "eo", "line_period_s", "n_rows", "centre_row"}}.get(kind)
+    extra = sorted(set(d) - keys) if keys is not None else []
+    if extra:
+        raise ValueError(f"`{where}` has unknown fields {extra}; a {kind} camera has {sorted(keys)}")
     fr = d.get("frame")
     frame = None
     if fr is not None:
@@ -239,7 +244,7 @@ def read_camera(path):
     """
     p = Path(path)
     try:
-        d = json.loads(p.read_text(encoding="utf-8"))
+        d = json.loads(p.read_text(encoding="utf-8-sig"))
     except json.JSONDecodeError as exc:
         raise ValueError(f"{p}: not JSON ({exc})") from None
     return camera_from_dict(d, where=str(p.name))

@@ -55,6 +55,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from .study_args import count, positive, seed
 
 RPC_DIR = Path(__file__).resolve().parents[1] / "tests" / "data" / "rpc"
 PAIR = ("s2p_phr1a_calanques1_RPC.XML", "s2p_phr1a_calanques3_RPC.XML")
@@ -298,11 +299,11 @@ def main(argv=None):
     from estimation.distributed import add_cluster_arguments
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--n", type=int, default=None, help="points (default 10,000,000; 200,000 with --quick)")
+    p.add_argument("--n", type=count, default=None, help="points (default 10,000,000; 200,000 with --quick)")
     add_cluster_arguments(p, chunk_default=250_000)
     p.add_argument("--quick", action="store_true", help="a small run (200,000 points in chunks of 25,000)")
-    p.add_argument("--sigma-px", type=float, default=0.5, help="measurement noise, pixels (default 0.5)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--sigma-px", type=positive, default=0.5, help="measurement noise, pixels (default 0.5)")
+    p.add_argument("--seed", type=seed, default=0, help="random seed (default 0)")
     p.add_argument("--workdir", help="folder for the measurement and result files (default: a temporary one, "
                                      "removed); must be shared by all workers with --scheduler")
     p.add_argument("--out", help="folder for bench_distributed.json and .md")

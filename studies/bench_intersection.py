@@ -39,6 +39,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from .study_args import count, count0, positive, seed
 
 RPC_DIR = Path(__file__).resolve().parents[1] / "tests" / "data" / "rpc"
 PAIR = ("s2p_phr1a_calanques1_RPC.XML", "s2p_phr1a_calanques3_RPC.XML")
@@ -237,14 +238,14 @@ def format_table(res) -> str:
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--n", type=int, default=1_000_000, help="points for the batch solver (default 1e6)")
-    p.add_argument("--n-sub", type=int, default=300, help="points for GTSAM and least_squares (default 300)")
-    p.add_argument("--sigma-px", type=float, default=0.5, help="measurement noise, pixels (default 0.5)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--n-large", type=int, default=0,
+    p.add_argument("--n", type=count, default=1_000_000, help="points for the batch solver (default 1e6)")
+    p.add_argument("--n-sub", type=count, default=300, help="points for GTSAM and least_squares (default 300)")
+    p.add_argument("--sigma-px", type=positive, default=0.5, help="measurement noise, pixels (default 0.5)")
+    p.add_argument("--seed", type=seed, default=0, help="random seed (default 0)")
+    p.add_argument("--n-large", type=count0, default=0,
                    help="also time one call on this many points against one pass and a loop (default 0: skip)")
-    p.add_argument("--loop-chunk", type=int, default=250_000, help="slice size of the loop (default 250,000)")
-    p.add_argument("--large-repeat", type=int, default=1, help="repeats of the --n-large timings, best kept (default 1)")
+    p.add_argument("--loop-chunk", type=count, default=250_000, help="slice size of the loop (default 250,000)")
+    p.add_argument("--large-repeat", type=count, default=1, help="repeats of the --n-large timings, best kept (default 1)")
     p.add_argument("--out", help="folder for bench_intersection.json and .md")
     a = p.parse_args(argv)
     print(f"seed {a.seed}")

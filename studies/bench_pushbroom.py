@@ -37,6 +37,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from .study_args import count, count0, seed
 
 _CPU = {}  # the best CPU seconds (time.process_time, all threads) of the last `_best` call
 
@@ -198,11 +199,11 @@ def format_table(res) -> str:
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--n-image", type=int, default=3000, help="points of one image (default 3000)")
-    p.add_argument("--n-block", type=int, default=150_000, help="observations of the block (default 150000)")
-    p.add_argument("--n-fallback", type=int, default=3000, help="points beyond the lines (default 3000)")
-    p.add_argument("--repeat", type=int, default=3, help="timing repeats, best taken (default 3)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--n-image", type=count, default=3000, help="points of one image (default 3000)")
+    p.add_argument("--n-block", type=count, default=150_000, help="observations of the block (default 150000)")
+    p.add_argument("--n-fallback", type=count0, default=3000, help="points beyond the lines (default 3000)")
+    p.add_argument("--repeat", type=count, default=3, help="timing repeats, best taken (default 3)")
+    p.add_argument("--seed", type=seed, default=0, help="random seed (default 0)")
     p.add_argument("--out", help="folder for bench_pushbroom.json and bench_pushbroom.md")
     a = p.parse_args(argv)
     print(f"seed {a.seed}")

@@ -81,6 +81,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from .study_args import count, positive, seed
 
 __all__ = [
     "CAMERA_ATOL_PX",
@@ -627,12 +628,12 @@ def main(argv=None):
     for k in SIMULATORS:
         p.add_argument(f"--{k}-size", type=_size, default=None, metavar="M,N,G",
                        help=f"{k} block: images, tie points, GCPs (default {FULL_SIZES[k]})")
-    p.add_argument("--n-check", type=int, default=None, help="check points per block (default 50; quick 20)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--sigma-px", type=float, default=0.5, help="image noise, pixels (default 0.5)")
+    p.add_argument("--n-check", type=count, default=None, help="check points per block (default 50; quick 20)")
+    p.add_argument("--seed", type=seed, default=0, help="random seed (default 0)")
+    p.add_argument("--sigma-px", type=positive, default=0.5, help="image noise, pixels (default 0.5)")
     p.add_argument("--blunder-rate", type=float, default=0.0,
                    help="blunders as a fraction of the observations (default 0; GTSAM's native LM is not robust)")
-    p.add_argument("--marginal-points", type=int, default=2000,
+    p.add_argument("--marginal-points", type=count, default=2000,
                    help="points whose GTSAM marginalCovariance is timed and extrapolated (default 2000)")
     p.add_argument("--engine-gtsam-max-s", type=float, default=180.0,
                    help="run the engine's GTSAM backend on the full block only if its time predicted from a "

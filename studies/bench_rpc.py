@@ -35,6 +35,7 @@ from contextlib import contextmanager, nullcontext
 from pathlib import Path
 
 import numpy as np
+from .study_args import count, seed
 
 DEFAULT_RPC = Path(__file__).resolve().parents[1] / "tests" / "data" / "rpc" / "s2p_phr1a_calanques1_RPC.XML"
 
@@ -248,12 +249,12 @@ def format_single(res) -> str:
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--rpc", default=str(DEFAULT_RPC), help="RPC file to benchmark")
-    p.add_argument("--n-project", type=int, default=1_000_000, help="points projected (default 1e6)")
-    p.add_argument("--n-localize", type=int, default=100_000, help="points localised (default 1e5)")
-    p.add_argument("--repeat", type=int, default=3, help="timing repeats, best taken (default 3)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--single-calls", type=int, default=2000, help="single-point calls per block (default 2000)")
-    p.add_argument("--single-blocks", type=int, default=5, help="blocks of single-point calls, median taken (default 5)")
+    p.add_argument("--n-project", type=count, default=1_000_000, help="points projected (default 1e6)")
+    p.add_argument("--n-localize", type=count, default=100_000, help="points localised (default 1e5)")
+    p.add_argument("--repeat", type=count, default=3, help="timing repeats, best taken (default 3)")
+    p.add_argument("--seed", type=seed, default=0, help="random seed (default 0)")
+    p.add_argument("--single-calls", type=count, default=2000, help="single-point calls per block (default 2000)")
+    p.add_argument("--single-blocks", type=count, default=5, help="blocks of single-point calls, median taken (default 5)")
     p.add_argument("--out", help="folder for bench_rpc.json and bench_rpc.md")
     a = p.parse_args(argv)
     print(f"seed {a.seed}")

@@ -52,6 +52,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from .study_args import count, seed
 
 ISD = Path(__file__).resolve().parents[1] / "tests" / "data" / "rpc" / "rpcm_wv01_2017.xml"
 
@@ -246,16 +247,16 @@ def format_table(res) -> str:
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--n-gcp", type=int, default=2000, help="GCPs of the batch adjustment (default 2000)")
-    p.add_argument("--n-graph", type=int, default=200, help="GCPs of the timed graph adjustment (default 200)")
-    p.add_argument("--n-graph-numpy", type=int, default=50,
+    p.add_argument("--n-gcp", type=count, default=2000, help="GCPs of the batch adjustment (default 2000)")
+    p.add_argument("--n-graph", type=count, default=200, help="GCPs of the timed graph adjustment (default 200)")
+    p.add_argument("--n-graph-numpy", type=count, default=50,
                    help="GCPs of the timed graph adjustment with the numpy projection (default 50)")
-    p.add_argument("--n-project", type=int, default=2000, help="points projected (default 2000)")
-    p.add_argument("--n-orbit", type=int, default=200, help="orbit control points (default 200)")
-    p.add_argument("--n-orbit-graph", type=int, default=16,
+    p.add_argument("--n-project", type=count, default=2000, help="points projected (default 2000)")
+    p.add_argument("--n-orbit", type=count, default=200, help="orbit control points (default 200)")
+    p.add_argument("--n-orbit-graph", type=count, default=16,
                    help="orbit points with covariances of the timed graph resection (default 16)")
-    p.add_argument("--repeat", type=int, default=3, help="timing repeats of the new paths, best taken (default 3)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--repeat", type=count, default=3, help="timing repeats of the new paths, best taken (default 3)")
+    p.add_argument("--seed", type=seed, default=0, help="random seed (default 0)")
     p.add_argument("--out", help="folder for bench_satellite.json and bench_satellite.md")
     a = p.parse_args(argv)
     print(f"seed {a.seed}")

@@ -52,6 +52,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from .study_args import count, positive, seed
 
 RPC_DIR = Path(__file__).resolve().parents[1] / "tests" / "data" / "rpc"
 BASE_MODELS = ("s2p_phr1a_calanques1_RPC.XML", "s2p_phr1a_calanques2_RPC.XML", "s2p_phr1a_calanques3_RPC.XML")
@@ -514,17 +515,17 @@ def format_table(res) -> str:
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--n-images", type=int, default=50, help="images (default 50)")
-    p.add_argument("--n-points", type=int, default=50_000, help="tie points, 3 observations each (default 50,000)")
-    p.add_argument("--n-gcp", type=int, default=200, help="GCPs, sigma 0.3 m per axis (default 200)")
-    p.add_argument("--sigma-px", type=float, default=0.5, help="image noise, pixels (default 0.5)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--n-images", type=count, default=50, help="images (default 50)")
+    p.add_argument("--n-points", type=count, default=50_000, help="tie points, 3 observations each (default 50,000)")
+    p.add_argument("--n-gcp", type=count, default=200, help="GCPs, sigma 0.3 m per axis (default 200)")
+    p.add_argument("--sigma-px", type=positive, default=0.5, help="image noise, pixels (default 0.5)")
+    p.add_argument("--seed", type=seed, default=0, help="random seed (default 0)")
     p.add_argument("--quick", action="store_true", help="a small block (6 images, 2,000 points, 30 GCPs)")
     p.add_argument("--no-lsq", action="store_true", help="skip scipy least_squares")
     p.add_argument("--lsq-default", action="store_true",
                    help="also run least_squares at its default tolerances (minutes on the full block)")
     p.add_argument("--no-gtsam", action="store_true", help="skip the GTSAM backend")
-    p.add_argument("--numba-threads", type=int, default=1,
+    p.add_argument("--numba-threads", type=count, default=1,
                    help="numba threads for the compiled RPC kernels during the run (default 1; 0 = numba's default)")
     p.add_argument("--out", help="folder for bench_triangulation.json and .md")
     a = p.parse_args(argv)

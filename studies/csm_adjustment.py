@@ -32,6 +32,7 @@ from estimation.triangulation import triangulate
 from factors.sensors import CSMSensor
 
 from .csm_scenes import ctx_stereo_pair, simulate_csm_block
+from .study_args import count, seed
 
 __all__ = ["MonteCarloResult", "monte_carlo", "identifiability", "main"]
 
@@ -107,8 +108,8 @@ def identifiability(n_gcp: int = 5, sigma_px: float = 0.3, seed: int = 1, k: int
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m studies.csm_adjustment", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--trials", type=int, default=100)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--trials", type=count, default=100)
+    ap.add_argument("--seed", type=seed, default=0)
     a = ap.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     r = monte_carlo(a.trials, a.seed, progress=lambda m: print(m, flush=True))

@@ -49,6 +49,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+from .study_args import count, positive, seed
 
 SCENARIOS = ("eo+io", "eo+f", "eo+pp", "eo", "io")
 SCENARIO_TEXT = {
@@ -372,15 +373,15 @@ def run(args):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--sigma-px", type=float, default=0.1, help="image noise and weight, pixels (default 0.1)")
+    p.add_argument("--sigma-px", type=positive, default=0.1, help="image noise and weight, pixels (default 0.1)")
     p.add_argument("--tilt-deg", type=float, default=None,
                    help="camera tilt, degrees, in the direction of the scenes camera's (default: its 1.03)")
     p.add_argument("--layer-range-m", type=float, default=600.0,
                    help="elevation range of the four layers, metres (default 600: -200, 0, 200, 400)")
-    p.add_argument("--max-steps", type=int, default=20_000, help="MCMC step cap per cell (default 20000)")
+    p.add_argument("--max-steps", type=count, default=20_000, help="MCMC step cap per cell (default 20000)")
     p.add_argument("--no-mcmc", action="store_true", help="skip the MCMC")
     p.add_argument("--no-sweep", action="store_true", help="skip the sweep")
-    p.add_argument("--seed", type=int, default=0, help="seed of the noise, starts and MCMC (default 0)")
+    p.add_argument("--seed", type=seed, default=0, help="seed of the noise, starts and MCMC (default 0)")
     p.add_argument("--quick", action="store_true",
                    help="the ten cells with MCMC on one, and a two-value tilt sweep of the plane (seconds)")
     p.add_argument("--out", help="output folder for the CSV, Markdown, JSON and PNG")

@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from studies.flat_plane_frame import _json_safe, write_csv
+from .study_args import count, positive, seed
 
 CONTROLS = ("layers", "plane")
 HEIGHTS = {"layers": (-100.0, 50.0, 200.0), "plane": (0.0,)}
@@ -250,14 +251,14 @@ def run(args):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--sigma-px", type=float, default=0.1, help="image noise and weight, pixels (default 0.1)")
-    p.add_argument("--max-steps", type=int, default=20_000, help="MCMC step cap per cell (default 20000)")
+    p.add_argument("--sigma-px", type=positive, default=0.1, help="image noise and weight, pixels (default 0.1)")
+    p.add_argument("--max-steps", type=count, default=20_000, help="MCMC step cap per cell (default 20000)")
     p.add_argument("--no-mcmc", action="store_true", help="no MCMC on the line cells")
     p.add_argument("--mcmc-segment", action="store_true", help="MCMC on the segment cells too (slow)")
     p.add_argument("--gtsam", action="store_true",
                    help="solve the segment cells with GTSAM's resect_pushbroom (its Python callbacks project "
                         "point by point: 10-30 s per cell) instead of least squares on the batch residuals")
-    p.add_argument("--seed", type=int, default=0, help="seed of the noise, starts and MCMC (default 0)")
+    p.add_argument("--seed", type=seed, default=0, help="seed of the noise, starts and MCMC (default 0)")
     p.add_argument("--quick", action="store_true",
                    help="three multi-starts of at most 30 evaluations per segment cell (the start dependence "
                         "from the linear theory) and MCMC on the layered line EO only (seconds)")

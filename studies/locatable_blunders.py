@@ -34,6 +34,7 @@ import argparse
 import dataclasses
 
 import numpy as np
+from .study_args import count
 
 __all__ = ["BLUNDER_PX", "NEES_LIMIT", "evaluate", "main", "run", "simulate"]
 
@@ -157,7 +158,7 @@ def run(seeds=range(20), *, direction: str = "line", blunder_rate: float = 0.07,
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=int, default=20, help="number of seeds (default 20)")
+    ap.add_argument("--seeds", type=count, default=20, help="number of seeds (default 20)")
     ap.add_argument("--direction", choices=("line", "any"), default="line", help="blunder direction (default line)")
     ap.add_argument("--blunder-rate", type=float, default=0.07, help="fraction of points with a blunder (default 0.07)")
     a = ap.parse_args(argv)

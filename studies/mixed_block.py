@@ -81,6 +81,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from .study_args import count, seed
 
 __all__ = [
     "EPHEMERIS_FREE",
@@ -586,8 +587,8 @@ def _markdown(rows, s) -> str:
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--seed", type=int, default=0, help="first random seed (default 0)")
-    p.add_argument("--seeds", type=int, default=1, help="number of seeds, from --seed on (default 1)")
+    p.add_argument("--seed", type=seed, default=0, help="first random seed (default 0)")
+    p.add_argument("--seeds", type=count, default=1, help="number of seeds, from --seed on (default 1)")
     p.add_argument("--quick", action="store_true", help="one seed, 120 tie points")
     p.add_argument("--out", default=None, help="folder for mixed_block.json and mixed_block.md")
     a = p.parse_args(argv)

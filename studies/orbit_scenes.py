@@ -27,6 +27,7 @@ import numpy as np
 
 from factors.geodesy import LocalFrame, geodetic2ecef
 from factors.orbit import ORBIT_PARAMS, WGS84_GM_M3_S2, OrbitalPushbroom
+from .study_args import count, seed
 
 __all__ = [
     "SPOT_LIKE",
@@ -295,9 +296,9 @@ def geometry_summary(scene: OrbitScene) -> dict:
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seed", type=int, default=0, help="seed of the DEM and points")
+    ap.add_argument("--seed", type=seed, default=0, help="seed of the DEM and points")
     ap.add_argument("--view-deg", type=float, nargs="+", default=[-20.0, 20.0], help="view angles, degrees")
-    ap.add_argument("--n-points", type=int, default=20, help="ground points")
+    ap.add_argument("--n-points", type=count, default=20, help="ground points")
     ap.add_argument("--out", type=Path, default=None, help="folder for orbit_scene.json")
     args = ap.parse_args(argv)
     print(f"seed {args.seed}")

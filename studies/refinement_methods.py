@@ -29,6 +29,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+from .study_args import count, seed
 
 RPC_DIR = Path(__file__).resolve().parents[1] / "tests" / "data" / "rpc"
 BLOCKS = {
@@ -162,8 +163,8 @@ def to_markdown(rows) -> str:
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", default="out/refinement_methods", help="output folder")
-    p.add_argument("--trials", type=int, default=10, help="simulated blocks per configuration (default 10)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--trials", type=count, default=10, help="simulated blocks per configuration (default 10)")
+    p.add_argument("--seed", type=seed, default=0, help="random seed (default 0)")
     p.add_argument("--quick", action="store_true", help="one trial, GCP counts 0 and 4, pair only (smoke test)")
     a = p.parse_args(argv)
     print(f"seed {a.seed}")

@@ -43,6 +43,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from .study_args import count, seed
 
 DEFAULT_RPC = Path(__file__).resolve().parents[1] / "tests" / "data" / "rpc" / "s2p_phr1a_calanques1_RPC.XML"
 FRAME_ORIGIN = (7.0, 45.0, 0.0)
@@ -192,12 +193,16 @@ def main(argv=None):
     p.add_argument("--pitch-deg", type=float, default=25.0, help="pushbroom forward pitch, degrees (default 25)")
     p.add_argument("--h-range-m", type=float, nargs=2, default=(0.0, 1000.0), metavar=("H_MIN", "H_MAX"),
                    help="pushbroom height range, metres above the ellipsoid (default 0 1000)")
-    p.add_argument("--grid", type=int, default=None, help="image grid nodes per axis (default 10, quick 6)")
-    p.add_argument("--n-random", type=int, default=None, help="random check points (default 500, quick 100)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the random check points (default 0)")
+    p.add_argument("--grid", type=count, default=None, help="image grid nodes per axis (default 10, quick 6)")
+    p.add_argument("--n-random", type=count, default=None, help="random check points (default 500, quick 100)")
+    p.add_argument("--seed", type=seed, default=0, help="seed of the random check points (default 0)")
     p.add_argument("--quick", action="store_true", help="a reduced table that runs in a few seconds")
     p.add_argument("--out", help="output folder for the CSV, Markdown, JSON and PNG")
     args = p.parse_args(argv)
+    if not args.h_range_m[0] < args.h_range_m[1]:
+        p.error(f"--h-range-m: H_MIN {args.h_range_m[0]:g} must be below H_MAX {args.h_range_m[1]:g}")
+    if args.grid is not None and args.grid < 2:
+        p.error(f"--grid: at least 2 nodes per axis, got {args.grid}")
     if args.grid is None:
         args.grid = 6 if args.quick else 10
     if args.n_random is None:

@@ -32,6 +32,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+from .study_args import positive, seed
 
 RPC_DIR = Path(__file__).resolve().parents[1] / "tests" / "data" / "rpc"
 
@@ -137,8 +138,8 @@ COLUMNS = ("model", "gcps", "distribution", "determined", "weak", "prior only", 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", default="out/satellite_correlations", help="output folder")
-    p.add_argument("--sigma-px", type=float, default=0.5, help="image noise, pixels (default 0.5)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--sigma-px", type=positive, default=0.5, help="image noise, pixels (default 0.5)")
+    p.add_argument("--seed", type=seed, default=0, help="random seed (default 0)")
     p.add_argument("--quick", action="store_true", help="only 7 spread and 7 clustered GCPs")
     a = p.parse_args(argv)
     print(f"seed {a.seed}")

@@ -67,6 +67,14 @@ def files(tmp_path_factory):
     orbit["params"]["a_m"] = 1000.0
     (d / "example" / "spot.orbit.json").write_text(json.dumps(orbit))
     f["example"] = d / "example" / "block.json"
+    shutil.copytree(EXAMPLE, d / "example_foo")
+    cam = json.loads((d / "example_foo" / "air.camera.json").read_text())
+    cam["foo"] = 1
+    (d / "example_foo" / "air.camera.json").write_text(json.dumps(cam))
+    f["example_foo"] = d / "example_foo" / "block.json"
+    shutil.copytree(EXAMPLE, d / "example_same")
+    shutil.copy(d / "example_same" / "rpc_1_rpc.txt", d / "example_same" / "rpc_2_rpc.txt")
+    f["example_same"] = d / "example_same" / "block.json"
     f["ground"] = d / "ground.csv"
     f["ground"].write_text("lon_deg,lat_deg,h_m\n5.5,43.25,100\n5.52,43.27,120\n")
     f["bom"] = d / "bom.csv"
@@ -189,6 +197,27 @@ def files(tmp_path_factory):
     f["gj_two_blunders"] = d / "gj_two_blunders.geojson"
     f["gj_two_blunders"].write_text(json.dumps(gj))
     f["two_blunder_ids"] = "|".join(re.escape(repr(gj["features"][k]["properties"]["id"])) for k in (1, 3))
+    # the fourth tour (issue 17): GeoJSON sigmas under the CSV's names, a misspelt property, an
+    # unmeasured GCP, a GDAL ground box beyond the poles, a camera file with an unknown field, two
+    # images with identical model files
+    gj = json.loads(QB_GCPS.read_text())
+    for ft in gj["features"]:
+        ft["properties"].update(sigma_e_m=-5, sigma_n_m=-5, sigma_u_m=-5)
+    f["gj_sig_neg"] = d / "gj_sig_neg.geojson"
+    f["gj_sig_neg"].write_text(json.dumps(gj))
+    gj = json.loads(QB_GCPS.read_text())
+    gj["features"][0]["properties"]["sigma_pix"] = 0.5
+    f["gj_typo"] = d / "gj_typo.geojson"
+    f["gj_typo"].write_text(json.dumps(gj))
+    f["gj_features_obj"] = d / "gj_features_obj.geojson"
+    f["gj_features_obj"].write_text(json.dumps({"type": "FeatureCollection", "features": {}}))
+    f["gcps_unseen"] = d / "gcps_unseen.csv"
+    f["gcps_unseen"].write_text(head + f"{rows[0][0]},{rows[0][1]!r},{rows[0][2]!r},{rows[0][3]!r},,\n"
+                                + "".join(body.splitlines(keepends=True)[1:]))
+    qb = json.loads(QB.read_text())
+    qb["RPC"]["MIN_LAT"] = "99"
+    f["qb_minlat"] = d / "qb_minlat_rpc.json"
+    f["qb_minlat"].write_text(json.dumps(qb))
     f["full"] = d / "full_out"
     f["full"].mkdir()
     (f["full"] / "old.txt").write_text("an earlier result\n")
@@ -396,8 +425,30 @@ CASES = [
      r"observations\[3\]: point .* in image .*: col 1e\+09, .* is outside the image", (NEW,)),
     ("triangulate: a misspelt field", "triangulate {block_typo} --out " + NEW, 2,
      r"images\[0\]: unknown field\(s\) 'frm'; an? image has .*form", (NEW,)),
-    ("triangulate: --alpha 2", "triangulate {block} --alpha 2 --out " + NEW, 2, r"--alpha: must be between 0 and 1",
+    ("triangulate: --alpha 2", "triangulate {block} --alpha 2 --out " + NEW, 2, r"--alpha: must be a significance",
      (NEW,)),
+    ("triangulate: --alpha 0.9", "triangulate {block} --alpha 0.9 --out " + NEW, 2,
+     r"--alpha: must be a significance level in \(0, 0\.1\]", (NEW,)),
+    ("triangulate: a camera file with an unknown field", "triangulate {example_foo} --out " + NEW, 2,
+     r"air\.camera\.json` has unknown fields \['foo'\]", (NEW,)),
+    ("triangulate: two images with identical model files", "triangulate {example_same} --out " + NEW, 2,
+     r"images 'rpc_1' and 'rpc_2' have the same model", (NEW,)),
+    ("refine: GeoJSON sigma_e_m -5", "refine {qb} --gcps {gj_sig_neg} --out " + NEW, 2,
+     r"sigmas must be 3 positive metres", (NEW,)),
+    ("refine: a misspelt GeoJSON property", "refine {qb} --gcps {gj_typo} --out " + NEW, 2,
+     r"feature 0: property `sigma_pix` is not read; did you mean `sigma_px`", (NEW,)),
+    ("refine: GeoJSON features not a list", "refine {qb} --gcps {gj_features_obj} --out " + NEW, 2,
+     r"`features` must be a list of Point Features, got dict", (NEW,)),
+    ("refine: a GCP without measurements", "refine {qb} --gcps {gcps_unseen} --out " + NEW, 2,
+     r"gcps_unseen\.csv: point\(s\) '.*' have no image measurements", (NEW,)),
+    ("refine: --crs with a vertical part", "refine {tri} --gcps {tri_gcps_m} --crs EPSG:32631+5773 --out " + NEW, 2,
+     r"--crs EPSG:32631\+5773: .* has a vertical part", (NEW,)),
+    ("info: a GDAL ground box beyond the pole", "rpc info {qb_minlat}", 2, r"MIN_LAT.*99 degrees is beyond \+-90",
+     ()),
+    ("study: zero points", "study bench-rpc --n-project 0", 2, None, ()),
+    ("study: --out not empty", "study mixed-block --quick --out {full}", 2, r"--out .*full_out: folder is not empty",
+     ()),
+    ("study: --out a file", "study mixed-block --quick --out {existing}", 2, r"existing\.csv: is a file", ()),
     ("triangulate: non-empty --out", "triangulate {block} --out {full}", 2, r"folder is not empty", ()),
     ("triangulate: a wrong model", "triangulate {block_wrong_model} --out " + NEW, 1,
      r"failed: .*image\(s\) {wrong_image} keeps \d+ of \d+.*nothing written", (NEW,)),
@@ -625,3 +676,30 @@ def test_pessimistic_covariances_are_a_warning_not_a_flag(files, capsys, tmp_pat
     assert "check points fit far better than their covariances say" in err and "disagree" not in err
     assert main(["--quiet", "refine", *tri, "--gcps", str(g), "--sigma-px", "0.5", "--out", str(tmp_path / "r")]) == 0
     assert "check points" not in capsys.readouterr().err
+
+
+def test_overwrite_removes_what_an_earlier_run_wrote_and_nothing_else(files, capsys, tmp_path):
+    """--overwrite: the folder holds one run's outputs (a figure of an earlier run with check points
+    goes when the new run has none); a file the user put there stays."""
+    lines = files["tri_gcps"].read_text().splitlines()
+    g = tmp_path / "gc.csv"
+    g.write_text("\n".join([lines[0] + ",role"] + [ln + (",check" if k < 3 else ",gcp")
+                                                   for k, ln in enumerate(lines[1:])]) + "\n")
+    tri = files["tri"].split()
+    out = tmp_path / "ow"
+    assert main(["--quiet", "refine", *tri, "--gcps", str(g), "--sigma-px", "0.5", "--out", str(out)]) == 0
+    assert (out / "check_points.png").exists()
+    (out / "my_notes.txt").write_text("mine\n")
+    assert main(["--quiet", "refine", *tri, "--gcps", str(files["tri_gcps"]), "--sigma-px", "0.5", "--out", str(out),
+                 "--overwrite"]) == 0
+    assert not (out / "check_points.png").exists()
+    assert (out / "my_notes.txt").read_text() == "mine\n" and (out / "report.json").exists()
+
+
+def test_measurements_that_carry_no_weight_are_a_flag(files, capsys):
+    """--sigma-px 1e5: the GCPs leave every correction at its prior; the 'refined' models are the
+    vendor's: exit 1 with a warning that says so."""
+    out = files["dir"] / "noweight"
+    rc = main(["refine", str(files["qb"]), "--gcps", str(files["gcps"]), "--sigma-px", "1e5", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 1 and "the GCPs do not move the corrections" in err, err

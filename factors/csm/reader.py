@@ -34,7 +34,8 @@ def read_csm(path):
             head = fh.read(64)
     except OSError as exc:
         raise CSMFormatError(f"{path}: cannot read: {exc.strerror or exc}", str(path)) from None
-    if head.lstrip()[:1] not in (b"{", b""):  # an ISD is a JSON object; a state starts with a model name
+    # an ISD is a JSON object; a state starts with a model name (a UTF-8 byte-order mark is skipped)
+    if head.removeprefix(b"\xef\xbb\xbf").lstrip()[:1] not in (b"{", b""):
         return read_state(path)
     obj, where = read_isd(path)
     fields = IsdFields(obj, where)

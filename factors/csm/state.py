@@ -120,7 +120,7 @@ def read_state(path):
     """
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        text = p.read_text(encoding="utf-8-sig")
     except UnicodeDecodeError as exc:
         raise CSMFormatError(f"{p}: not UTF-8 text ({exc.reason} at byte {exc.start})", str(p)) from None
     return parse_state(text, str(p))

@@ -117,7 +117,7 @@ def main(argv=None) -> int:
           f"{r.band[0]:.2f}..{r.band[1]:.2f}): {'calibrated' if r.calibrated else 'NOT calibrated'}; "
           f"check points: mean NEES/dof {r.check_nees_mean:.2f}")
     for w in identifiability():
-        print(f"weak: {w}")
+        print(f"weak: {w.description} (relative eigenvalue {w.relative_eigenvalue:.2g})")
     return 0 if r.calibrated else 1
 
 

@@ -8,31 +8,29 @@ import argparse
 __all__ = ["count", "count0", "seed", "positive"]
 
 
-def count(text: str) -> int:
-    """An integer >= 1 (points, trials, repeats)."""
+def _integer_at_least(text: str, minimum: int, what: str) -> int:
     try:
         v = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {v}")
+    if v < minimum:
+        raise argparse.ArgumentTypeError(f"must be {what}, got {v}")
     return v
+
+
+def count(text: str) -> int:
+    """An integer >= 1 (points, trials, repeats)."""
+    return _integer_at_least(text, 1, "at least 1")
 
 
 def count0(text: str) -> int:
     """An integer >= 0 (0 = off)."""
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be 0 (off) or more, got {v}")
-    return v
+    return _integer_at_least(text, 0, "0 (off) or more")
 
 
 def seed(text: str) -> int:
     """A random seed: an integer >= 0 (numpy's generators take no negative seed)."""
-    return count0(text)
+    return _integer_at_least(text, 0, "0 or more (a random seed)")
 
 
 def positive(text: str) -> float:

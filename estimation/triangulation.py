@@ -1555,9 +1555,13 @@ class _Problem:
             w = np.linalg.eigvalsh(Uv[doubt])
             bad[doubt] = w[:, 0] <= 1e-12 * np.maximum(w[:, -1], np.finfo(float).tiny)
         if bad.any():
-            ids = [self.block.points.ids[i] for i in var[bad][:10]]
+            pts = var[bad][:10]
+            ids = [self.block.points.ids[i] for i in pts]
+            O = self.block.observations
+            seen = sorted({self.block.images[m].id for m in O.image[np.isin(O.point, pts)]})
             raise RankDeficiencyError(f"the observations do not determine the ground points {ids} "
-                                      "(rays parallel, or too few)", [])
+                                      f"(rays parallel, or too few; seen in images {seen}: a model or "
+                                      "measurement there may be wrong)", [])
         return ReducedSystem(nb["rows"], nb["U"], nb["gp"], nb["N"], nb["gc"], nb["var"], self._pairs)
 
     def check_determined(self, values, active, cam_priors, rank_rtol, estimator=None):

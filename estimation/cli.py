@@ -1165,10 +1165,11 @@ def _refine_into(args, models, pts, obs, datums, sigma_source, stems, out, final
             meas = next((c for c in r.variance_components if c.group == "image measurements"), None)
             if meas is not None and np.isfinite(meas.factor) and meas.sigma_scale > MEAS_FLAG_SCALE \
                     and meas.p_value < 1e-6:
+                worst = _worst_tie_points(models, r, pts, obs, args.method)
                 warnings.append(f"{MEAS_FLAG} {meas.sigma_scale:.3g} x the stated sigma (variance factor "
                                 f"{meas.factor:.3g}, p = {meas.p_value:.2g}) after the GCP screening: a blunder among "
                                 "the tie or check point measurements (they are not screened), or the stated sigma "
-                                "is too small")
+                                "is too small" + (f"; largest tie-point residuals (RMS px): {worst}" if worst else ""))
             written = []
             for m, (src, fm) in enumerate(zip(args.rpc, r.models)):
                 if fm is None:
@@ -1453,6 +1454,28 @@ MIN_KEPT_FRACTION = 0.5  # an image (or the block) that keeps less of its observ
 
 
 CHECK_P_FLAG = 1e-6  # check points this unlikely under their covariances: a flagged result (exit 1)
+
+
+def _worst_tie_points(models, r, pts, obs, form, k: int = 3) -> str:
+    """The ``k`` tie points whose measurements fit the refined models worst (RMS of their
+    residuals at their adjusted positions, pixels), named with the value: the suspects of a
+    measurement blunder refine does not screen. Empty when there are no estimated tie points."""
+    from factors import compensated_project
+
+    tie = np.flatnonzero(pts.role == "tie")
+    est = getattr(r, "tie_points_lon_lat_h", None)
+    if est is None or tie.size == 0 or len(est) != tie.size:
+        return ""
+    out = []
+    for j, i in enumerate(tie):
+        sel = obs.point == i
+        if not sel.any() or not np.isfinite(est[j]).all():
+            continue
+        res = [np.subtract(compensated_project(models[m], r.params_px[m], form, *est[j]), (c, rr))
+               for m, c, rr in zip(obs.image[sel], obs.col[sel], obs.row[sel])]
+        out.append((float(np.sqrt(np.mean(np.square(res)))), pts.ids[i]))
+    out.sort(reverse=True)
+    return ", ".join(f"{pid} {v:.3g}" for v, pid in out[:k])
 
 
 def _worst_check_points(check, k: int = 3) -> str:

@@ -703,3 +703,22 @@ def test_measurements_that_carry_no_weight_are_a_flag(files, capsys):
     rc = main(["refine", str(files["qb"]), "--gcps", str(files["gcps"]), "--sigma-px", "1e5", "--out", str(out)])
     err = capsys.readouterr().err
     assert rc == 1 and "the GCPs do not move the corrections" in err, err
+
+
+def test_a_tie_point_blunder_is_named(files, capsys, tmp_path):
+    """refine does not screen tie points, but when their measurements inflate the variance factor it
+    names the tie points that fit worst: an 80 px blunder in one of them leads the list."""
+    lines = files["tri_gcps"].read_text().splitlines()
+    rows = [lines[0] + ",role"]
+    for k, ln in enumerate(lines[1:]):
+        f = ln.split(",")
+        if k == 6:
+            f[6] = repr(float(f[6]) + 80.0)  # col_px_1 of the third of four tie points
+        rows.append(",".join(f) + (",gcp" if k < 4 else ",tie"))
+    g = tmp_path / "gt.csv"
+    g.write_text("\n".join(rows) + "\n")
+    bad = lines[7].split(",")[0]
+    main(["--quiet", "refine", *files["tri"].split(), "--gcps", str(g), "--sigma-px", "0.5", "--out",
+          str(tmp_path / "t")])
+    err = capsys.readouterr().err
+    assert f"largest tie-point residuals (RMS px): {bad} " in err, err

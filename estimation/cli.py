@@ -67,6 +67,16 @@ EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_PIPE = 0, 1, 2, 141  # 141: the reader we
 ID_COLUMNS = ("point_id", "id")  # a CSV's point identifier, passed through to the output
 
 
+_MEANINGFUL_COLUMNS = {
+    "datum": "heights here are above the WGS84 ellipsoid; convert EGM96 heights first, h = H + N",
+    "vertical_datum": "heights here are above the WGS84 ellipsoid; convert EGM96 heights first, h = H + N",
+    "h_m": "the DEM gives the heights",
+    "sigma_px": "no measurement sigma is used",
+    "sigma_e_m": "no ground sigma is used",
+}
+"""Columns other commands read that a plain column reader would skip silently, with the reason."""
+
+
 def _read_columns(path: str, names: tuple[str, ...], ids: list | None = None) -> list[np.ndarray]:
     """Read float columns by header name from a CSV file; errors name file, line and field.
     With a list ``ids``, the first of `ID_COLUMNS` the file has is appended to it (its name
@@ -80,6 +90,11 @@ def _read_columns(path: str, names: tuple[str, ...], ids: list | None = None) ->
             raise CLIError(
                 f"{path}: line 1: missing column(s) {', '.join(missing)}; header is {', '.join(reader.fieldnames)}"
             )
+        unread = [c for c in _MEANINGFUL_COLUMNS if c in reader.fieldnames and c not in names]
+        if unread:
+            c = unread[0]
+            raise CLIError(f"{path}: line 1: column `{c}` is not read here ({_MEANINGFUL_COLUMNS[c]}); this command "
+                           f"reads {', '.join(names)}: remove the column")
         cols = {n: [] for n in names}
         id_col = next((c for c in ID_COLUMNS if c in reader.fieldnames), None)
         if ids is not None and id_col is not None:
@@ -653,7 +668,8 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
             except (TypeError, ValueError, IndexError):
                 raise CLIError(f"{where}: image measurements must be [col, row] pixel pairs") from None
             if not all(np.isfinite(cr).all() for cr in obs.values()):
-                raise CLIError(f"{where}: point {pr.get('id', n)!r}: image measurements must be finite pixels, got "
+                raise CLIError(f"{where}: point {pr.get('id', f.get('id', n))!r}: image measurements must be finite "
+                               "pixels, got "
                                f"{imgs}")
             csv_sig = [c for c in ("sigma_e_m", "sigma_n_m", "sigma_u_m") if c in pr]
             if csv_sig and "sigmas_enu_m" in pr:
@@ -661,7 +677,7 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
             if csv_sig and len(csv_sig) < 3:
                 raise CLIError(f"{where}: property {', '.join(csv_sig)} without the others: give sigma_e_m, "
                                "sigma_n_m and sigma_u_m together (metres), or sigmas_enu_m = [e, n, u]")
-            ids.append(str(pr.get("id", n)))
+            ids.append(str(pr.get("id", f.get("id", n))))  # properties.id, else the Feature's id (RFC 7946)
             ll.append((lon, lat, h))
             datums.append(row_datum(pr.get("datum"), where))
             sig.append([pr[c] for c in ("sigma_e_m", "sigma_n_m", "sigma_u_m")] if csv_sig
@@ -676,6 +692,9 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
         if reader.fieldnames is None:
             raise CLIError(f"{path}: empty file")
         need = ("id", *xy, "h_m")
+        if to_wgs84 and {"lon_deg", "lat_deg"} & set(reader.fieldnames) and set(xy) & set(reader.fieldnames):
+            raise CLIError(f"{path}: line 1: columns lon_deg/lat_deg and, with --crs {crs}, x, y: give one layout "
+                           "(drop --crs to read lon_deg, lat_deg; or drop those columns)")
         missing = [c for c in need if c not in reader.fieldnames]
         if missing:
             raise CLIError(f"{path}: line 1: missing column(s) {', '.join(missing)}; header is "
@@ -910,6 +929,10 @@ def _check_measurement_columns(path, fieldnames, n_images) -> None:
     import re
 
     for name in fieldnames:
+        if re.fullmatch(r"sigma_px_\d+", name or ""):
+            raise CLIError(f"{path}: line 1: column `{name}`: per-image sigmas are not read; give `sigma_px` (one "
+                           "per point) or one row per measurement with its own sigma_px (columns point_id, image, "
+                           "col_px, row_px, sigma_px)")
         mo = re.fullmatch(r"(col|row)_px_(\d+)", name or "")
         if mo and int(mo.group(2)) >= n_images:
             raise CLIError(f"{path}: line 1: column `{name}` is for image {mo.group(2)}, but {n_images} RPC file(s) "
@@ -1046,6 +1069,13 @@ def _compensation_report(r, files) -> dict:
 def _cmd_refine(args) -> int:
     datum = _datum_name(args.vertical_datum, "--vertical-datum")
     _distinct_inputs(args.rpc, "RPC")
+    if args.method.startswith("ground-poly"):
+        unused = [o for o, given in (("--format", args.format is not None), ("--no-priors", args.no_priors),
+                                     ("--no-loo", args.no_loo),
+                                     ("--variance-components", args.variance_components != "test")) if given]
+        if unused:
+            raise CLIError(f"--method {args.method} corrects ground coordinates and writes no RPC, priors, "
+                           f"leave-one-out or variance components: {', '.join(unused)} would be ignored")
     models = [_load(f) for f in args.rpc]
     _distinct_models(models, args.rpc, "RPC")
     pts, obs, datums, sigma_source = read_gcps(args.gcps, len(models), datum, args.sigma_px, args.crs)
@@ -1414,6 +1444,8 @@ def _cmd_triangulate(args) -> int:
                        + (f" ({exc.filename})" if exc.filename and str(exc.filename) != str(args.block) else "")) from exc
     except (ValueError, KeyError, TypeError) as exc:
         raise CLIError(_about(args.block, exc)) from exc
+    if args.no_snooping and args.alpha is not None:
+        raise CLIError(f"--no-snooping and --alpha {args.alpha:g}: without snooping there is no test level; give one")
     if args.write_rpc and not block.frame.ellipsoid.is_wgs84:
         raise CLIError(f"{args.block}: --write-rpc: RPCs are defined on WGS84, but this block is on "
                        f"{_body(block.frame)}: leave out --write-rpc")
@@ -1426,7 +1458,7 @@ def _cmd_triangulate(args) -> int:
     with staged_folder(args.out, overwrite=args.overwrite, inputs=inputs) as out:
         try:
             r = triangulate(block, robust=None if args.robust == "none" else args.robust,
-                            snooping_alpha=None if args.no_snooping else args.alpha,
+                            snooping_alpha=None if args.no_snooping else (args.alpha or 0.001),
                             variance_components=args.variance_components, progress=say)
         except (ValueError, RankDeficiencyError) as exc:
             raise CLIError(str(exc)) from exc
@@ -1978,7 +2010,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--out", required=True, help="output folder")
     a.add_argument("--robust", choices=("huber", "cauchy", "none"), default="huber",
                    help="robust loss of the first stage (default huber)")
-    a.add_argument("--alpha", type=_significance, default=0.001,
+    a.add_argument("--alpha", type=_significance, default=None,
                    help="data-snooping significance level, 0 < alpha <= 0.1 (default 0.001)")
     a.add_argument("--no-snooping", action="store_true", help="no blunder tests")
     a.add_argument("--write-rpc", action="store_true",

@@ -185,13 +185,23 @@ class Ellipsoid:
             if k not in d:
                 raise ValueError(f"`{where}` lacks `{k}` (metres)")
         try:
-            return cls(d["a_m"], d["b_m"], d.get("name", ""))
+            e = cls(d["a_m"], d["b_m"], d.get("name", ""))
         except ValueError as exc:
             raise ValueError(f"`{where}`: {exc}") from None
+        known = _BODY_RADII_M.get(e.name.strip().lower())
+        if known is not None and (abs(e.a_m - known[0]) > 0.01 * known[0] or abs(e.b_m - known[1]) > 0.01 * known[0]):
+            raise ValueError(f"`{where}`: named {e.name!r}, whose radii are about a = {known[0]:.0f} m, "
+                             f"b = {known[1]:.0f} m, but gives a = {e.a_m:.0f} m, b = {e.b_m:.0f} m")
+        return e
 
 
 WGS84 = Ellipsoid(WGS84_A_M, WGS84_B_M, "WGS84")
 """The WGS84 ellipsoid (NIMA TR8350.2), every frame's default."""
+
+_BODY_RADII_M = {"wgs84": (WGS84_A_M, WGS84_B_M), "earth": (WGS84_A_M, WGS84_B_M),
+                 "mars": (3396190.0, 3376200.0), "moon": (1737400.0, 1737400.0)}
+# names an ellipsoid read from a file may carry, with their bodies' radii (IAU 2015 for Mars and the
+# Moon): a name that contradicts the radii by more than 1 % is refused (a Mars frame labelled Earth)
 
 
 def _polish_min_h(ell: Ellipsoid) -> float:

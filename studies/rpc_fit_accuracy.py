@@ -199,6 +199,9 @@ def main(argv=None):
     p.add_argument("--quick", action="store_true", help="a reduced table that runs in a few seconds")
     p.add_argument("--out", help="output folder for the CSV, Markdown, JSON and PNG")
     args = p.parse_args(argv)
+    if not abs(args.pitch_deg) < 60.0:
+        p.error(f"--pitch-deg: the simulated pushbroom's forward pitch must be within +-60 degrees (beyond, its rays "
+                f"graze the ground), got {args.pitch_deg:g}")
     if not args.h_range_m[0] < args.h_range_m[1]:
         p.error(f"--h-range-m: H_MIN {args.h_range_m[0]:g} must be below H_MAX {args.h_range_m[1]:g}")
     if args.grid is not None and args.grid < 2:

@@ -218,6 +218,30 @@ def files(tmp_path_factory):
     qb["RPC"]["MIN_LAT"] = "99"
     f["qb_minlat"] = d / "qb_minlat_rpc.json"
     f["qb_minlat"].write_text(json.dumps(qb))
+    # the fifth tour: per-image sigma columns, a datum column where heights are ellipsoidal only,
+    # lon/lat beside --crs x, y, a usgscsm state with NaN, a Mars frame named Earth
+    f["meas_sigk"] = d / "meas_sigk.csv"
+    f["meas_sigk"].write_text("point_id,col_px_0,row_px_0,col_px_1,row_px_1,sigma_px_0,sigma_px_1\n"
+                              "p1,100,200,110,190,0.1,0.1\n")
+    f["ground_datum"] = d / "ground_datum.csv"
+    f["ground_datum"].write_text("lon_deg,lat_deg,h_m,datum\n5.5,43.25,100,egm96\n")
+    f["gcps_both_xy"] = d / "gcps_both_xy.csv"
+    f["gcps_both_xy"].write_text("id,x,y,lon_deg,lat_deg,h_m,col_px_0,row_px_0\ng1,703173.4,4790459.3,5.5,43.2,100,1,2\n")
+    csm = Path(__file__).parent / "data" / "csm"
+    st = (csm / "usgscsm_states" / "ctxLineScan.state.txt").read_text()
+    f["csm_nan"] = d / "ctx_nan.state.txt"
+    f["csm_nan"].write_text(st.replace('"m_centerEphemerisTime": 316465864.8457341', '"m_centerEphemerisTime": NaN'))
+    mars = {"format": "sensorgraph-block/2",
+            "frame": {"lon_deg": 77.3, "lat_deg": 17.9, "h_m": 0.0,
+                      "ellipsoid": {"name": "Earth", "a_m": 3396190.0, "b_m": 3376200.0}},
+            "images": [{"id": "ctx0", "sensor": "csm", "model": str(csm / "ctxLineScan.json")}],
+            "points": [{"id": "t", "role": "tie"}], "observations": []}
+    f["block_earth_named_mars"] = d / "block_earth_named_mars.json"
+    f["block_earth_named_mars"].write_text(json.dumps(mars))
+    mars["frame"]["ellipsoid"]["name"] = "Mars"
+    mars["images"][0]["model"] = str(f["csm_nan"])
+    f["block_csm_nan"] = d / "block_csm_nan.json"
+    f["block_csm_nan"].write_text(json.dumps(mars))
     f["full"] = d / "full_out"
     f["full"].mkdir()
     (f["full"] / "old.txt").write_text("an earlier result\n")
@@ -446,6 +470,21 @@ CASES = [
     ("info: a GDAL ground box beyond the pole", "rpc info {qb_minlat}", 2, r"MIN_LAT.*99 degrees is beyond \+-90",
      ()),
     ("study: zero points", "study bench-rpc --n-project 0", 2, None, ()),
+    ("study: a pitch of 95 degrees", "study rpc-fit-accuracy --quick --pitch-deg 95", 2, None, ()),
+    ("intersect: per-image sigma columns", "intersect --rpc {rpc} --rpc {rpc2} --csv {meas_sigk}", 2,
+     r"column `sigma_px_0`: per-image sigmas are not read", ()),
+    ("project: a datum column", "rpc project {rpc} --csv {ground_datum}", 2,
+     r"ground_datum\.csv: line 1: column `datum` is not read here", ()),
+    ("refine: lon/lat beside --crs x, y", "refine {qb} --gcps {gcps_both_xy} --crs EPSG:32631 --out " + NEW, 2,
+     r"columns lon_deg/lat_deg and, with --crs EPSG:32631, x, y: give one layout", (NEW,)),
+    ("refine: ground-poly with --format", "refine {qb} --gcps {gcps} --method ground-poly1 --format rpb --out " + NEW,
+     2, r"--method ground-poly1 .* --format would be ignored", (NEW,)),
+    ("triangulate: --no-snooping with --alpha", "triangulate {block} --no-snooping --alpha 0.01 --out " + NEW, 2,
+     r"--no-snooping and --alpha 0\.01", (NEW,)),
+    ("triangulate: a Mars frame named Earth", "triangulate {block_earth_named_mars} --out " + NEW, 2,
+     r"`frame\.ellipsoid`: named 'Earth', whose radii are about a = 6378137 m", (NEW,)),
+    ("triangulate: a usgscsm state with NaN", "triangulate {block_csm_nan} --out " + NEW, 2,
+     r"ctx_nan\.state\.txt: `m_centerEphemerisTime`: not a finite number", (NEW,)),
     ("study: --out not empty", "study mixed-block --quick --out {full}", 2, r"--out .*full_out: folder is not empty",
      ()),
     ("study: --out a file", "study mixed-block --quick --out {existing}", 2, r"existing\.csv: is a file", ()),

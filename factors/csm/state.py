@@ -96,6 +96,12 @@ def parse_state(text: str, where: str = "state"):
         raise CSMFormatError(f"{where}: the state after line 1 is not JSON ({exc})", where) from None
     if not isinstance(d, dict):
         raise CSMFormatError(f"{where}: the state is a JSON object, got {type(d).__name__}", where)
+    for key, v in d.items():
+        vals = v if isinstance(v, list) else [v]
+        bad = [i for i, x in enumerate(vals) if isinstance(x, float) and not np.isfinite(x)]
+        if bad:
+            at = f"[{bad[0]}]" if isinstance(v, list) else ""
+            raise CSMFormatError(f"{where}: `{key}{at}`: not a finite number ({vals[bad[0]]})", where, key)
     try:
         return _line_scanner(d) if name == LINE_SCANNER else _frame(d)
     except KeyError as exc:

@@ -156,7 +156,14 @@ def _cmd_info(args) -> int:
     return 0
 
 
+CHECK_MAX_POINTS = 2_000_000  # rpc check's grid: about 1 GB of working arrays at this size
+
+
 def _cmd_check(args) -> int:
+    n_pts = args.grid**2 * args.layers
+    if n_pts > CHECK_MAX_POINTS:
+        raise CLIError(f"--grid {args.grid} --layers {args.layers} is {n_pts:,} points; at most "
+                       f"{CHECK_MAX_POINTS:,} (e.g. --grid 200 --layers 50)")
     m = _load(args.file)
     n = args.grid
     u = np.linspace(-1.0, 1.0, n)
@@ -354,6 +361,10 @@ def _cmd_convert(args) -> int:
             write_rpb(m, tmp)
         else:
             tmp.write_text(json.dumps(to_gdal_metadata(m), indent=1))
+    if getattr(m, "inverse", None) is not None:
+        print(f"sensorgraph: note: {args.file}'s vendor inverse (image-to-ground) polynomials are not carried: "
+              f"the {args.to} format has none; sensorgraph localises with the exact inverse of the forward RPC",
+              file=sys.stderr)
     return 0
 
 
@@ -410,7 +421,19 @@ def _read_measurements(path: str, n_images: int):
     sig = np.ones((N, n_images))
     for i, m, c, r, sg in obs:
         col[i, m], row[i, m], sig[i, m] = c, r, sg
+    _refuse_twin_measurements(path, list(ids), col, row)
     return list(ids), col, row, sig, has_sigma
+
+
+def _refuse_twin_measurements(path, ids, col, row) -> None:
+    """Two point ids with every measurement identical: the same point twice (it would count double)."""
+    seen = {}
+    for i in range(len(ids)):
+        key = tuple(np.nan_to_num(np.r_[col[i], row[i]], nan=-1e300).tolist())
+        if key in seen:
+            raise CLIError(f"{path}: points {ids[seen[key]]!r} and {ids[i]!r} have identical measurements in every "
+                           "image: the same point twice under two ids; keep one")
+        seen[key] = i
 
 
 def _read_wide_measurements(path, reader, n_images):
@@ -449,6 +472,7 @@ def _read_wide_measurements(path, reader, n_images):
     if not ids:
         raise CLIError(f"{path}: no data rows after the header")
     shape = (len(ids), n_images)
+    _refuse_twin_measurements(path, ids, np.array(cols).reshape(shape), np.array(rows).reshape(shape))
     return (ids, np.array(cols).reshape(shape), np.array(rows).reshape(shape), np.array(sigs).reshape(shape),
             has_sigma)
 
@@ -472,7 +496,9 @@ def _cmd_intersect(args) -> int:
             raise CLIError(f"{args.csv}: point {ids[i]!r}: its measurement in image {k} ({args.rpc[k]}), col "
                            f"{col[i, k]:.6g}, row {row[i, k]:.6g} px, is outside that image (more than {DOMAIN_LIMIT} "
                            f"half-widths from its centre); {far.size} measurement(s) like it")
-    sigma = sig if has_sigma else args.sigma_px
+    if has_sigma and args.sigma_px is not None:
+        print(f"sensorgraph: warning: {_SIGMA_UNUSED.format(args.sigma_px)}", file=sys.stderr)
+    sigma = sig if has_sigma else (1.0 if args.sigma_px is None else args.sigma_px)
     try:
         r = intersect(models, col, row, sigma_px=sigma, min_angle_deg=args.min_angle_deg, allow_failures=True,
                       domain_margin=INTERSECT_DOMAIN_MARGIN)
@@ -586,7 +612,7 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
 
     Returns (BlockPoints, BlockObservations, datums, sigma_source): the points
     with ellipsoidal heights, the vertical datum each height was given in, and
-    where the measurement sigmas came from ("file", "option" or "implicit").
+    where the measurement sigmas came from ("file", "file and option", "option" or "implicit").
     """
     from estimation.refinement import BlockObservations, BlockPoints
     from factors.geoid import VERTICAL_DATUMS, to_ellipsoidal
@@ -692,6 +718,9 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
         if reader.fieldnames is None:
             raise CLIError(f"{path}: empty file")
         need = ("id", *xy, "h_m")
+        if not to_wgs84 and {"x", "y"} & set(reader.fieldnames):
+            raise CLIError(f"{path}: line 1: columns x, y are read only with --crs (projected coordinates); "
+                           "give --crs, or drop them to use lon_deg, lat_deg")
         if to_wgs84 and {"lon_deg", "lat_deg"} & set(reader.fieldnames) and set(xy) & set(reader.fieldnames):
             raise CLIError(f"{path}: line 1: columns lon_deg/lat_deg and, with --crs {crs}, x, y: give one layout "
                            "(drop --crs to read lon_deg, lat_deg; or drop those columns)")
@@ -787,6 +816,15 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
         raise CLIError(f"`--sigma-px` must be a positive number of pixels, got {sigma_px!r}")
     fallback = 1.0 if sigma_px is None else float(sigma_px)
     source = "file" if any(v is not None for v in spx) else ("option" if sigma_px is not None else "implicit")
+    if source == "file" and sigma_px is not None and any(v is None for v in spx):
+        source = "file and option"  # the option fills the points without a sigma_px
+    twins = {}
+    for i, o in enumerate(meas):
+        key = (tuple(ll[i]), tuple(sorted(o.items())))
+        if key in twins:
+            raise CLIError(f"{path}: points {ids[twins[key]]!r} and {ids[i]!r} are identical (coordinates and every "
+                           "measurement): the same point twice under two ids weighs it double; keep one")
+        twins[key] = i
     empty = [ids[i] for i, obs in enumerate(meas) if not obs]
     if empty:
         raise CLIError(f"{path}: point(s) {', '.join(map(repr, empty[:10]))} have no image measurements (every "
@@ -1164,6 +1202,10 @@ def _refuse_failed_fit(r, args) -> None:
             f"{worst}; nothing written")
 
 
+_SIGMA_UNUSED = ("--sigma-px {:g} is not used: every measurement has its own sigma_px (the option fills in only "
+                 "missing ones)")
+
+
 def _refine_into(args, models, pts, obs, datums, sigma_source, stems, out, final, said) -> int:
     """`_cmd_refine` once its inputs are read: computes, then writes into the staging folder
     ``out`` (reports name the files in ``final``, where they are moved on success); what it says
@@ -1175,6 +1217,8 @@ def _refine_into(args, models, pts, obs, datums, sigma_source, stems, out, final
     if sigma_source == "implicit":
         warnings.append("image measurement sigma not given (no `sigma_px` column or property, no --sigma-px): "
                         "1 px assumed (the variance components below say whether the data agree)")
+    if args.sigma_px is not None and sigma_source == "file":
+        warnings.append(_SIGMA_UNUSED.format(args.sigma_px))
     report: dict = {"method": args.method, "images": args.rpc, "gcps_file": args.gcps,
                     "n_gcp": int((pts.role == "gcp").sum()), "n_check": int((pts.role == "check").sum()),
                     "n_tie": int((pts.role == "tie").sum()), "vertical_datum": _datum_report(datums),
@@ -1612,6 +1656,8 @@ def _triangulate_into(args, block, r, out, final, said) -> int:
     if args.sigma_px is None and block_sigma_implicit(args.block):
         warnings.insert(0, "image measurement sigma not given for every observation (no `sigma_px`, no --sigma-px): "
                            "1 px assumed where missing (see the variance components)")
+    if args.sigma_px is not None and not block_sigma_implicit(args.block):
+        warnings.insert(0, _SIGMA_UNUSED.format(args.sigma_px))
     sections = [_warnings_section(warnings), _variance_section(r), _parameter_section(r), _prior_dominated_section(r),
                 _models_section(refined), _rejected_section(rejected, dropped),
                 {"title": "Heights", "note": f"Input point heights: {_block_datum(args.block)} (converted on reading). "
@@ -1650,8 +1696,10 @@ def _triangulate_into(args, block, r, out, final, said) -> int:
     rel = r.points_reliability if r.points_reliability is not None else np.full(len(r.point_ids), np.nan)
     terms = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
     cov_names = ["cov_ee_m2", "cov_en_m2", "cov_eu_m2", "cov_nn_m2", "cov_nu_m2", "cov_uu_m2"]
+    measured = np.bincount(block.observations.point, minlength=len(r.point_ids)) > 0
     flags = ["unlocatable blunder: rejected" if pid in unloc else "unverifiable" if pid in unver
-             else "not estimated" if not np.isfinite(r.points_lon_lat_h[i]).all() else ""
+             else "not estimated" if not np.isfinite(r.points_lon_lat_h[i]).all()
+             else "no measurements: not in the adjustment" if not measured[i] else ""
              for i, pid in enumerate(r.point_ids)]
     with open(out / "points.csv", "w", newline="") as f:
         w = csv.writer(f, lineterminator="\n")
@@ -1697,7 +1745,7 @@ def _public_name(path: str) -> str:
 def block_sigma_implicit(path) -> bool:
     """Whether some observation of a block file has no ``sigma_px`` (it then defaults to 1 px)."""
     try:
-        d = json.loads(Path(path).read_text(encoding="utf-8"))
+        d = json.loads(Path(path).read_text(encoding="utf-8-sig"))
     except (OSError, ValueError):
         return False
     return any(isinstance(o, dict) and "sigma_px" not in o for o in d.get("observations") or [])
@@ -1706,7 +1754,7 @@ def block_sigma_implicit(path) -> bool:
 def _block_datum(path) -> str:
     """The vertical datum a block file declares for its points' heights (converted on reading)."""
     try:
-        d = json.loads(Path(path).read_text(encoding="utf-8"))
+        d = json.loads(Path(path).read_text(encoding="utf-8-sig"))
     except (OSError, ValueError):
         return "ellipsoid"
     top = d.get("vertical_datum", "ellipsoid")
@@ -1936,7 +1984,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     a.add_argument("--rpc", action="append", required=True, help="RPC file of an image; repeat, in image order")
     a.add_argument("--csv", required=True, help="measurements CSV (see above)")
-    a.add_argument("--sigma-px", type=_sigma_px, default=1.0,
+    a.add_argument("--sigma-px", type=_sigma_px, default=None,
                    help="pixel sigma when the CSV has no sigma_px (default 1)")
     a.add_argument("--alpha", type=_significance, default=0.001,
                    help="significance of the per-point chi-square test of the residuals (default 0.001): points "

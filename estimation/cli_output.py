@@ -143,7 +143,9 @@ def check_misspelt_columns(path, fieldnames, known) -> None:
         if n is None or n in known or re.fullmatch(r"(col|row|sigma)_px_[0-9]+", n):
             continue  # a numbered column of an image that was not given: its reader says so
         same = [k for k in absent if canon(k) == canon(n)]
-        near = same or difflib.get_close_matches(n, absent, n=1, cutoff=0.8)
+        # a known column shortened (`sigma` for sigma_px, `col` for col_px) counts as close too
+        short = [k for k in absent if len(canon(n)) >= 3 and canon(k).startswith(canon(n) + "_")]
+        near = same or short or difflib.get_close_matches(n, absent, n=1, cutoff=0.8)
         if near:
             plain = [k for k in known if not re.search(r"_[0-9]+$", k)]
             numbered = sorted({re.sub(r"_[0-9]+$", "_k", k) for k in known if re.search(r"_[0-9]+$", k)})

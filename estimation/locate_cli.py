@@ -55,6 +55,10 @@ def read_pixels(path: str):
         if missing:
             raise CLIError(f"{path}: line 1: missing column(s) {', '.join(missing)}; "
                            f"header is {', '.join(reader.fieldnames)}")
+        for c in ("h_m", "datum", "lon_deg", "lat_deg"):
+            if c in reader.fieldnames:
+                raise CLIError(f"{path}: line 1: column `{c}` is not read: locate takes the ground from the DEM "
+                               "(point_id, col_px, row_px[, sigma_px]); remove the column")
         has_sigma = "sigma_px" in reader.fieldnames
         names = ("col_px", "row_px") + (("sigma_px",) if has_sigma else ())
         ids, vals, seen = [], [], set()

@@ -588,10 +588,13 @@ def _markdown(rows, s) -> str:
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--seed", type=seed, default=0, help="first random seed (default 0)")
-    p.add_argument("--seeds", type=count, default=1, help="number of seeds, from --seed on (default 1)")
+    p.add_argument("--seeds", type=count, default=None, help="number of seeds, from --seed on (default 1)")
     p.add_argument("--quick", action="store_true", help="one seed, 120 tie points")
     p.add_argument("--out", default=None, help="folder for mixed_block.json and mixed_block.md")
     a = p.parse_args(argv)
+    if a.quick and a.seeds is not None:
+        p.error("--quick runs one seed: leave out --seeds, or leave out --quick")
+    a.seeds = 1 if a.seeds is None else a.seeds
     kw = {"n_tie": 120} if a.quick else {}
     seeds = [a.seed] if a.quick else list(range(a.seed, a.seed + a.seeds))
     print(f"seeds {seeds[0]}..{seeds[-1]}")

@@ -163,10 +163,13 @@ def to_markdown(rows) -> str:
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", default="out/refinement_methods", help="output folder")
-    p.add_argument("--trials", type=count, default=10, help="simulated blocks per configuration (default 10)")
+    p.add_argument("--trials", type=count, default=None, help="simulated blocks per configuration (default 10)")
     p.add_argument("--seed", type=seed, default=0, help="random seed (default 0)")
     p.add_argument("--quick", action="store_true", help="one trial, GCP counts 0 and 4, pair only (smoke test)")
     a = p.parse_args(argv)
+    if a.quick and a.trials is not None:
+        p.error("--quick runs one trial: leave out --trials, or leave out --quick")
+    a.trials = 10 if a.trials is None else a.trials
     print(f"seed {a.seed}")
     rng = np.random.default_rng(a.seed)
     if a.quick:

@@ -215,7 +215,7 @@ def test_refine_reads_sigma_px_per_point(tmp_path):
     f.write_text("id,lon_deg,lat_deg,h_m,sigma_px,col_px,row_px\na,1,2,3,0.25,10,20\nb,1,2,3,,11,21\n")
     _, obs, _, source = read_gcps(str(f), 1, sigma_px=0.7)
     np.testing.assert_allclose(obs.sigma_px, [0.25, 0.7])
-    assert source == "file"
+    assert source == "file and option"  # b has no sigma_px: the option fills it
     f.write_text("id,lon_deg,lat_deg,h_m,sigma_px,col_px,row_px\na,1,2,3,zero,10,20\n")
     with pytest.raises(CLIError, match="line 2: `sigma_px` must be a number of pixels"):
         read_gcps(str(f), 1)

@@ -223,6 +223,11 @@ def files(tmp_path_factory):
     f["meas_sigk"] = d / "meas_sigk.csv"
     f["meas_sigk"].write_text("point_id,col_px_0,row_px_0,col_px_1,row_px_1,sigma_px_0,sigma_px_1\n"
                               "p1,100,200,110,190,0.1,0.1\n")
+    f["meas_sigma_short"] = d / "meas_sigma_short.csv"
+    f["meas_sigma_short"].write_text("point_id,image,col_px,row_px,sigma\np1,0,100,200,20\np1,1,110,190,20\n")
+    f["gcps_twin"] = d / "gcps_twin.csv"
+    first = body.splitlines(keepends=True)[0]
+    f["gcps_twin"].write_text(head + body + "twin," + first.split(",", 1)[1])
     f["ground_datum"] = d / "ground_datum.csv"
     f["ground_datum"].write_text("lon_deg,lat_deg,h_m,datum\n5.5,43.25,100,egm96\n")
     f["gcps_both_xy"] = d / "gcps_both_xy.csv"
@@ -381,7 +386,7 @@ CASES = [
     ("refine: --out is a file", "refine {qb} --gcps {gcps} --out {existing}", 2, r"existing\.csv: is a file", ()),
     ("refine: no GCPs", "refine {qb} --gcps {gcps_check} --out " + NEW, 2, r"gcps_check\.csv: no GCPs", (NEW,)),
     ("refine: wrong column names", "refine {qb} --gcps {gcps_cols} --out " + NEW, 2,
-     r"gcps_cols\.csv: line 1: missing column\(s\) id, lon_deg", (NEW,)),
+     r"gcps_cols\.csv: line 1: column `lon` is not read; did you mean `lon_deg`", (NEW,)),
     ("refine: --sigma-px -1", "refine {qb} --gcps {gcps} --sigma-px -1 --out " + NEW, 2, r"--sigma-px", (NEW,)),
     ("refine: col without row", "refine {qb} --gcps {gcps_norow} --out " + NEW, 2,
      r"gcps_norow\.csv: line 3: point .*`col_px_0` is given but `row_px_0` is empty", (NEW,)),
@@ -471,6 +476,15 @@ CASES = [
      ()),
     ("study: zero points", "study bench-rpc --n-project 0", 2, None, ()),
     ("study: a pitch of 95 degrees", "study rpc-fit-accuracy --quick --pitch-deg 95", 2, None, ()),
+    ("study: --quick with --trials", "study refinement-methods --quick --trials 3", 2, None, ()),
+    ("check: a grid of 1e8 points", "rpc check {rpc} --grid 1000 --layers 100", 2,
+     r"--grid 1000 --layers 100 is 100,000,000 points; at most 2,000,000", ()),
+    ("intersect: a column `sigma`", "intersect --rpc {rpc} --rpc {rpc2} --csv {meas_sigma_short}", 2,
+     r"column `sigma` is not read; did you mean `sigma_px`", ()),
+    ("refine: x, y without --crs", "refine {qb} --gcps {gcps_both_xy} --out " + NEW, 2,
+     r"columns x, y are read only with --crs", (NEW,)),
+    ("refine: the same GCP under two ids", "refine {qb} --gcps {gcps_twin} --out " + NEW, 2,
+     r"points '.*' and 'twin' are identical", (NEW,)),
     ("intersect: per-image sigma columns", "intersect --rpc {rpc} --rpc {rpc2} --csv {meas_sigk}", 2,
      r"column `sigma_px_0`: per-image sigmas are not read", ()),
     ("project: a datum column", "rpc project {rpc} --csv {ground_datum}", 2,

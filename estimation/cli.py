@@ -1602,6 +1602,15 @@ def _block_result_warnings(r, block) -> list:
         if mine.sum() >= 2 and gone[mine].all():
             out.append(f"GCP {block.points.ids[i]!r}: all {int(mine.sum())} of its measurements were rejected: its "
                        "coordinates (or id) are probably wrong, not its measurements")
+    blind = [im.id for m, im in enumerate(block.images) if not np.any(obs.image == m)]
+    if blind:
+        out.append(f"{len(blind)} image(s) without any measurement: their corrections are the priors' and their "
+                   f"written models the a-priori ones: {', '.join(blind[:10])}")
+    P = block.points
+    tied = [P.ids[i] for i in range(len(P.ids)) if P.role[i] == "tie" and np.isfinite(P.lon_deg[i])]
+    if tied:
+        out.append(f"{len(tied)} tie point(s) carry coordinates, which a tie point does not use (role check to "
+                   f"test them, gcp to control the block): {', '.join(tied[:10])}" + (" ..." if len(tied) > 10 else ""))
     unseen = [block.points.ids[i] for i in range(len(block.points.ids)) if not np.any(obs.point == i)]
     if unseen:
         out.append(f"{len(unseen)} point(s) without any measurement take no part in the adjustment (a GCP among "

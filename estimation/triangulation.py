@@ -104,6 +104,7 @@ import contextlib
 import dataclasses
 import json
 import os
+import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -223,6 +224,9 @@ class BlockImage:
     def __post_init__(self):
         if not isinstance(self.id, str) or not self.id:
             raise ValueError(f"`id` must be a non-empty string, got {self.id!r}")
+        if not _SAFE_ID.fullmatch(self.id):
+            raise ValueError(f"image id {self.id!r}: the adjusted models are written as <id><suffix>, so an image id "
+                             "is a plain file name: letters, digits and . _ - + (no path separator, no leading dot)")
         if isinstance(self.model, Sensor):
             if self.model.kind != self.sensor:
                 raise ValueError(f"`sensor` of image {self.id!r} is {self.sensor!r} but its Sensor model is of kind "
@@ -290,6 +294,8 @@ class BlockImage:
 
 
 _PROBE_FRAME = LocalFrame(0.0, 0.0, 0.0)  # only for validating a model's type in BlockImage
+_SAFE_ID = re.compile(r"[A-Za-z0-9_+\-][A-Za-z0-9_.+\-]{0,199}")
+"""An image id, used as a file name of its adjusted model: no path separator, no leading dot."""
 
 
 def _probe_frame(cls, model) -> LocalFrame:
@@ -2112,6 +2118,8 @@ class TriangulationResult:
             paths = []
             if sn is not None and sn.model is not None:
                 target = d / f"{im.id}{sn.support_suffix}"
+                if target.resolve().parent != d.resolve():  # BlockImage ids are plain names; never write elsewhere
+                    raise ValueError(f"image id {im.id!r} would write {target} outside {d}")
                 with_cov = getattr(sn, "write_adjusted", None)  # formats that hold a covariance (usgscsm states)
                 paths.append(with_cov(target, im.cov) if with_cov is not None else sn.write(target))
             else:

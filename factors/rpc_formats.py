@@ -264,15 +264,34 @@ def _short(text: str, n: int = 40) -> str:
     return text if len(text) <= n else text[:n] + "..."
 
 
+# the smallest and largest meaningful magnitudes of the normalisation scales: half an image of at least
+# one pixel, a ground box of at least a centimetre (1e-7 deg), at most the globe; heights at least 1 mm
+_SCALE_LIMITS = {"samp_scale": (0.5, None, "pixels"), "line_scale": (0.5, None, "pixels"),
+                 "lat_scale": (1e-7, 90.0, "degrees"), "long_scale": (1e-7, 180.0, "degrees"),
+                 "height_scale": (1e-3, None, "metres")}
+
+
+def _check_scales(ctx: _Ctx, values: dict, names: Mapping[str, str], fields) -> None:
+    """Zero or degenerate normalisation scales are refused, naming the field. A negative scale is
+    kept: real files have them (SkySat's and GDAL's test files carry a negative LAT_SCALE), and the
+    normalisation (x - OFF) / SCALE is then a reflection the coefficients were fitted with."""
+    for f in fields:
+        v = values[f]
+        lo, hi, unit = _SCALE_LIMITS[f]
+        if v == 0.0:
+            raise ctx.error("scale is zero", names.get(f, f))
+        if abs(v) < lo or (hi is not None and abs(v) > hi):
+            raise ctx.error(f"scale {v:g} {unit}: its magnitude is outside {lo:g}..{hi if hi is not None else 'inf'} "
+                            f"{unit}", names.get(f, f))
+
+
 def _build(ctx: _Ctx, values: dict, names: Mapping[str, str], inverse: RPCInverse | None = None) -> RPCModel:
     """RPCModel from parsed values, with file-named errors.
 
     ``values`` maps RPCModel field names to floats/arrays (err_* may be None
     or absent); ``names`` maps field names to the names used by the format.
     """
-    for f in _SCALE_FIELDS:
-        if values[f] == 0.0:
-            raise ctx.error("scale is zero", names.get(f, f))
+    _check_scales(ctx, values, names, _SCALE_FIELDS)
     try:
         return RPCModel(
             **{f: values[f] for f in _SCALAR_FIELDS + _COEFF_FIELDS},
@@ -285,9 +304,7 @@ def _build(ctx: _Ctx, values: dict, names: Mapping[str, str], inverse: RPCInvers
 
 
 def _build_inverse(ctx: _Ctx, values: dict, names: Mapping[str, str]) -> RPCInverse:
-    for f in ("samp_scale", "line_scale", "long_scale", "lat_scale", "height_scale"):
-        if values[f] == 0.0:
-            raise ctx.error("scale is zero", names.get(f, f))
+    _check_scales(ctx, values, names, ("samp_scale", "line_scale", "long_scale", "lat_scale", "height_scale"))
     try:
         return RPCInverse(**values)
     except (ValueError, TypeError) as exc:  # defensive

@@ -67,6 +67,20 @@ def files(tmp_path_factory):
     orbit["params"]["a_m"] = 1000.0
     (d / "example" / "spot.orbit.json").write_text(json.dumps(orbit))
     f["example"] = d / "example" / "block.json"
+    shutil.copytree(EXAMPLE, d / "example_trav")  # an image id that climbs out of --out
+    blk_t = json.loads((d / "example_trav" / "block.json").read_text())
+    old_id = blk_t["images"][3]["id"]
+    blk_t["images"][3]["id"] = "../../escaped"
+    for o in blk_t["observations"]:
+        if o["image"] == old_id:
+            o["image"] = "../../escaped"
+    (d / "example_trav" / "block.json").write_text(json.dumps(blk_t))
+    f["example_trav"] = d / "example_trav" / "block.json"
+    f["escaped"] = d.parent / "escaped_rpc.txt"
+    text_s = (PLEIADES.parent / "gdal_ikonos_hobart_rpc.txt").read_text()
+    f["tiny_scale"] = d / "tiny_scale_rpc.txt"
+    f["tiny_scale"].write_text("\n".join("SAMP_SCALE: 1e-300" if ln.startswith("SAMP_SCALE") else ln
+                                          for ln in text_s.splitlines()))
     shutil.copytree(EXAMPLE, d / "example_foo")
     cam = json.loads((d / "example_foo" / "air.camera.json").read_text())
     cam["foo"] = 1
@@ -477,6 +491,9 @@ CASES = [
     ("study: zero points", "study bench-rpc --n-project 0", 2, None, ()),
     ("study: a pitch of 95 degrees", "study rpc-fit-accuracy --quick --pitch-deg 95", 2, None, ()),
     ("study: --quick with --trials", "study refinement-methods --quick --trials 3", 2, None, ()),
+    ("triangulate: an image id with a path", "triangulate {example_trav} --out " + NEW, 2,
+     r"image id '\.\./\.\./escaped': the adjusted models are written as <id><suffix>", (NEW, "{escaped}")),
+    ("info: a scale of 1e-300 px", "rpc info {tiny_scale}", 2, r"SAMP_SCALE.*magnitude is outside 0\.5\.\.inf", ()),
     ("check: a grid of 1e8 points", "rpc check {rpc} --grid 1000 --layers 100", 2,
      r"--grid 1000 --layers 100 is 100,000,000 points; at most 2,000,000", ()),
     ("intersect: a column `sigma`", "intersect --rpc {rpc} --rpc {rpc2} --csv {meas_sigma_short}", 2,

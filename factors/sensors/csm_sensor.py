@@ -41,6 +41,9 @@ urad at 300 km is 15 m; 100 m leaves room for an uncalibrated boresight); ``rate
 ``focal_m=0.01`` the focal bias (usgscsm adds it to the focal length in millimetres when
 projecting: 10 micrometres, thermal focus changes).
 Frame: ``position_m=100``, ``rotation_rad=1e-3`` (0.06 degree, reconstructed pointing).
+A usgscsm state's own ``m_covariance`` is not read as the prior (usgscsm fills it with its
+defaults, gsd^2, which are no a-priori knowledge); give ``prior_sigmas`` per image to use an
+earlier adjustment's sigmas.
 """
 
 from __future__ import annotations

@@ -693,6 +693,9 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
                 obs = {int(k): (float(v[0]), float(v[1])) for k, v in imgs.items()}
             except (TypeError, ValueError, IndexError):
                 raise CLIError(f"{where}: image measurements must be [col, row] pixel pairs") from None
+            if len(obs) != len(imgs) or any(str(int(k)) != str(k) for k in imgs):
+                raise CLIError(f"{where}: `images` keys must be image numbers 0, 1, ... each once, without leading "
+                               f"zeros, got {list(imgs)}")
             if not all(np.isfinite(cr).all() for cr in obs.values()):
                 raise CLIError(f"{where}: point {pr.get('id', f.get('id', n))!r}: image measurements must be finite "
                                "pixels, got "
@@ -731,6 +734,10 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
                                                                  if to_wgs84 else ""))
         _check_measurement_columns(path, reader.fieldnames, n_images)
         long = "image" in reader.fieldnames  # one row per measurement (as intersect reads)
+        wide_cols = [n for n in reader.fieldnames if re.fullmatch(r"(col|row)_px_\d+", n or "")]
+        if long and wide_cols:
+            raise CLIError(f"{path}: line 1: columns of both layouts (`image` with col_px, row_px, and "
+                           f"{wide_cols[0]}): give one row per measurement or one row per point")
         if long and not {"col_px", "row_px"} <= set(reader.fieldnames):
             raise CLIError(f"{path}: line 1: a column `image` needs `col_px` and `row_px` (one row per measurement)")
         long_rows = {}  # id -> (index into the lists, first line, the row's point fields)
@@ -972,6 +979,9 @@ def _check_measurement_columns(path, fieldnames, n_images) -> None:
                            "per point) or one row per measurement with its own sigma_px (columns point_id, image, "
                            "col_px, row_px, sigma_px)")
         mo = re.fullmatch(r"(col|row)_px_(\d+)", name or "")
+        if mo and len(mo.group(2)) > 1 and mo.group(2).startswith("0"):
+            raise CLIError(f"{path}: line 1: column `{name}`: image numbers are written without leading zeros "
+                           f"(`{mo.group(1)}_px_{int(mo.group(2))}`)")
         if mo and int(mo.group(2)) >= n_images:
             raise CLIError(f"{path}: line 1: column `{name}` is for image {mo.group(2)}, but {n_images} RPC file(s) "
                            f"were given (images 0..{n_images - 1}, in command-line order)")
@@ -1107,13 +1117,15 @@ def _compensation_report(r, files) -> dict:
 def _cmd_refine(args) -> int:
     datum = _datum_name(args.vertical_datum, "--vertical-datum")
     _distinct_inputs(args.rpc, "RPC")
-    if args.method.startswith("ground-poly"):
-        unused = [o for o, given in (("--format", args.format is not None), ("--no-priors", args.no_priors),
-                                     ("--no-loo", args.no_loo),
+    if args.method.startswith("ground-poly") or args.method == "refit":
+        unused = [o for o, given in (("--format", args.format is not None and args.method != "refit"),
+                                     ("--no-priors", args.no_priors), ("--no-loo", args.no_loo),
                                      ("--variance-components", args.variance_components != "test")) if given]
+        what = ("corrects ground coordinates and writes no RPC, priors, leave-one-out or variance components"
+                if args.method != "refit" else "re-fits the coefficients with its own regularisation: no "
+                "correction priors, leave-one-out or variance components")
         if unused:
-            raise CLIError(f"--method {args.method} corrects ground coordinates and writes no RPC, priors, "
-                           f"leave-one-out or variance components: {', '.join(unused)} would be ignored")
+            raise CLIError(f"--method {args.method} {what}: {', '.join(unused)} would be ignored")
     models = [_load(f) for f in args.rpc]
     _distinct_models(models, args.rpc, "RPC")
     pts, obs, datums, sigma_source = read_gcps(args.gcps, len(models), datum, args.sigma_px, args.crs)

@@ -243,7 +243,14 @@ def unique_names(names) -> list[str]:
     seen = {}
     for n in names:
         seen[n] = seen.get(n, 0) + 1
-    return [f"{n}_{k}" if seen[n] > 1 else n for k, n in enumerate(names)]
+    out = [f"{n}_{k}" if seen[n] > 1 else n for k, n in enumerate(names)]
+    taken = set()
+    for k, n in enumerate(out):  # a suffixed name may equal another input's own (RPC_1 beside RPC, RPC)
+        while n in taken:
+            n += f"_{k}"
+        out[k] = n
+        taken.add(n)
+    return out
 
 
 @contextlib.contextmanager

@@ -592,6 +592,13 @@ def _known_keys(e, kind, where):
                              f"{', '.join(sorted(_BLOCK_KEYS[kind]))}")
 
 
+def _text(v, what) -> str:
+    """An id of a block file: a non-empty string (a number or null would be turned into one silently)."""
+    if not isinstance(v, str) or not v:
+        raise ValueError(f"{what} must be a non-empty string (an id), got {json.dumps(v)}")
+    return v
+
+
 def _need(d, key, where):
     if not isinstance(d, dict):
         raise ValueError(f"{where} must be a JSON object, got {type(d).__name__}")
@@ -680,7 +687,7 @@ def read_block(path, *, default_sigma_px: float = 1.0) -> Block:
     for n, e in enumerate(_need(d, "images", where)):
         w = f"{where}: images[{n}]"
         _known_keys(e, "image", w)
-        iid = str(_need(e, "id", w))
+        iid = _text(_need(e, "id", w), f"{w}: `id`")
         if iid in image_entry:
             raise ValueError(f"{w}: image id {iid!r} is given twice (also images[{image_entry[iid]}])")
         image_entry[iid] = n
@@ -740,7 +747,7 @@ def read_block(path, *, default_sigma_px: float = 1.0) -> Block:
     for n, e in enumerate(pts):
         w = f"{where}: points[{n}]"
         _known_keys(e, "point", w)
-        ids.append(str(_need(e, "id", w)))
+        ids.append(_text(_need(e, "id", w), f"{w}: `id`"))
         r = e.get("role", "tie")
         role.append(r)
         if r == "tie" and "lon_deg" not in e:
@@ -797,7 +804,7 @@ def read_block(path, *, default_sigma_px: float = 1.0) -> Block:
     for n, e in enumerate(_need(d, "observations", where)):
         w = f"{where}: observations[{n}]"
         _known_keys(e, "observation", w)
-        pt, im = str(_need(e, "point", w)), str(_need(e, "image", w))
+        pt, im = _text(_need(e, "point", w), f"{w}: `point`"), _text(_need(e, "image", w), f"{w}: `image`")
         if pt not in pidx:
             raise ValueError(f"{w}: `point` {pt!r} is not among the points")
         if im not in iidx:

@@ -242,6 +242,16 @@ def files(tmp_path_factory):
     f["gcps_twin"] = d / "gcps_twin.csv"
     first = body.splitlines(keepends=True)[0]
     f["gcps_twin"].write_text(head + body + "twin," + first.split(",", 1)[1])
+    f["gcps_00"] = d / "gcps_00.csv"
+    f["gcps_00"].write_text(head.replace("col_px_0,row_px_0", "col_px_00,row_px_00") + body)
+    f["gcps_mixed"] = d / "gcps_mixed.csv"
+    f["gcps_mixed"].write_text("id,lon_deg,lat_deg,h_m,image,col_px,row_px,col_px_0,row_px_0\n"
+                               f"{rows[0][0]},{rows[0][1]!r},{rows[0][2]!r},{rows[0][3]!r},0,1,2,3,4\n")
+    gj = json.loads(QB_GCPS.read_text())
+    ji = gj["features"][0]["properties"].pop("ji")
+    gj["features"][0]["properties"]["images"] = {"0": ji, "00": [1000.0, 1000.0]}
+    f["gj_keys00"] = d / "gj_keys00.geojson"
+    f["gj_keys00"].write_text(json.dumps(gj))
     f["ground_datum"] = d / "ground_datum.csv"
     f["ground_datum"].write_text("lon_deg,lat_deg,h_m,datum\n5.5,43.25,100,egm96\n")
     f["gcps_both_xy"] = d / "gcps_both_xy.csv"
@@ -491,6 +501,14 @@ CASES = [
     ("study: zero points", "study bench-rpc --n-project 0", 2, None, ()),
     ("study: a pitch of 95 degrees", "study rpc-fit-accuracy --quick --pitch-deg 95", 2, None, ()),
     ("study: --quick with --trials", "study refinement-methods --quick --trials 3", 2, None, ()),
+    ("refine: a zero-padded image number", "refine {qb} --gcps {gcps_00} --out " + NEW, 2,
+     r"column `col_px_00`: image numbers are written without leading zeros", (NEW,)),
+    ("refine: both measurement layouts", "refine {qb} --gcps {gcps_mixed} --out " + NEW, 2,
+     r"columns of both layouts", (NEW,)),
+    ("refine: GeoJSON image keys 0 and 00", "refine {qb} --gcps {gj_keys00} --out " + NEW, 2,
+     r"`images` keys must be image numbers 0, 1, \.\.\. each once", (NEW,)),
+    ("refine: refit with --no-priors", "refine {qb} --gcps {gcps} --method refit --no-priors --out " + NEW, 2,
+     r"--method refit re-fits .*: --no-priors would be ignored", (NEW,)),
     ("triangulate: an image id with a path", "triangulate {example_trav} --out " + NEW, 2,
      r"image id '\.\./\.\./escaped': the adjusted models are written as <id><suffix>", (NEW, "{escaped}")),
     ("info: a scale of 1e-300 px", "rpc info {tiny_scale}", 2, r"SAMP_SCALE.*magnitude is outside 0\.5\.\.inf", ()),
@@ -792,3 +810,25 @@ def test_a_tie_point_blunder_is_named(files, capsys, tmp_path):
           str(tmp_path / "t")])
     err = capsys.readouterr().err
     assert f"largest tie-point residuals (RMS px): {bad} " in err, err
+
+
+def test_stems_made_distinct_never_collide(tmp_path):
+    """RPC.txt, RPC.txt and RPC_1.txt: the suffixed second name must not become the third's."""
+    from estimation.cli_output import unique_names
+
+    names = unique_names(["RPC", "RPC", "RPC_1"])
+    assert len(set(names)) == 3 and names[:2] == ["RPC_0", "RPC_1"], names
+
+
+def test_block_ids_must_be_strings(files, tmp_path):
+    from estimation.triangulation import read_block
+
+    blk = json.loads(files["block"].read_text())
+    blk["points"][0]["id"] = None
+    p = tmp_path / "b.json"
+    p.write_text(json.dumps(blk))
+    for im in blk["images"]:  # the model paths relative to the copy
+        im["model"] = str(files["block"].parent / im["model"])
+    p.write_text(json.dumps(blk))
+    with pytest.raises(ValueError, match=r"points\[0\]: `id` must be a non-empty string \(an id\), got null"):
+        read_block(p)

@@ -680,7 +680,7 @@ def read_gcps(path: str, n_images: int, vertical_datum: str = "ellipsoid", sigma
             pr = f.get("properties") or {}
             if not isinstance(pr, dict):
                 raise CLIError(f"{where}: `properties` must be an object")
-            _misspelt_properties(where, pr)
+            check_misspelt_columns(where, list(pr), GCP_PROPERTIES, where="property", noun="properties")
             if "ji" in pr and "images" in pr:
                 raise CLIError(f"{where}: properties give both `ji` and `images`: give one")
             imgs = pr.get("images") or ({"0": pr["ji"]} if "ji" in pr else None)
@@ -909,15 +909,6 @@ def _long_measurement(path, ln, rec, n_images):
 GCP_PROPERTIES = ("id", "ji", "images", "role", "datum", "sigma_px", "sigmas_enu_m", "sigma_e_m", "sigma_n_m",
                   "sigma_u_m")
 """The GeoJSON GCP properties read; others are kept out of the computation (orthority's files carry more)."""
-
-
-def _misspelt_properties(where, pr) -> None:
-    """Refuse a property that is not read but looks like one that is (as the CSV readers do for columns)."""
-    try:
-        check_misspelt_columns(where, list(pr), GCP_PROPERTIES)
-    except CLIError as exc:
-        raise CLIError(str(exc).replace("line 1: column", "property").replace("columns read", "properties read")) \
-            from None
 
 
 def _crs_transformer(crs: str):

@@ -123,8 +123,11 @@ class StrictDictReader(csv.DictReader):
         return rec
 
 
-def check_misspelt_columns(path, fieldnames, known) -> None:
+def check_misspelt_columns(path, fieldnames, known, *, where: str = "line 1: column", noun: str = "columns") -> None:
     """Refuse a header column that is not among ``known`` but close to one of them.
+
+    ``where`` and ``noun`` name the thing in the message (a GeoJSON reader passes
+    "property" and "properties").
 
     Close: the same name but for case, spaces or dashes, or a `difflib` ratio of at least
     0.8 to a known column the header does not have (``sigma_pix`` for ``sigma_px``,
@@ -149,7 +152,7 @@ def check_misspelt_columns(path, fieldnames, known) -> None:
         if near:
             plain = [k for k in known if not re.search(r"_[0-9]+$", k)]
             numbered = sorted({re.sub(r"_[0-9]+$", "_k", k) for k in known if re.search(r"_[0-9]+$", k)})
-            raise CLIError(f"{path}: line 1: column `{n}` is not read; did you mean `{near[0]}`? (columns read: "
+            raise CLIError(f"{path}: {where} `{n}` is not read; did you mean `{near[0]}`? ({noun} read: "
                            f"{', '.join(plain + numbered)})")
 
 

@@ -49,6 +49,7 @@ earlier adjustment's sigmas.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -85,6 +86,31 @@ def csm_ellipsoid(camera) -> Ellipsoid:
     a, b = float(camera.semi_major_m), float(camera.semi_minor_m)
     name = next((n for (ka, kb), n in _KNOWN_BODIES.items() if abs(ka - a) < 1e-3 and abs(kb - b) < 1e-3), "")
     return Ellipsoid.from_radii(a, b, name or "the camera's body")
+
+
+@functools.lru_cache(maxsize=64)
+def _camera_constants(camera) -> tuple[float, float]:
+    """(difference step in metres, forward sign) of a nominal camera, computed once per camera (a
+    sensor is rebuilt at every parameter update, its camera is not).
+
+    The step: a hundredth of the ground sample distance at the image centre, at most 1 m
+    (usgscsm's test cameras image a 10 m sphere). The sign: that of the camera z of the ground
+    the image centre sees. usgscsm takes the surface intersection nearest the sensor on either
+    side of the focal plane (its synthetic test cameras look along -z, CTX along +z); a point on
+    the other side projects to the same pixel but is behind the sensor (status 2).
+    """
+    h = float(np.mean(camera.height_range_m))
+    lc, sc = camera.n_lines / 2.0, camera.n_samples / 2.0
+    a = np.array(camera.image_to_ground_ecef(lc, sc, h), float)
+    b = np.array(camera.image_to_ground_ecef(lc + 1.0, sc + 1.0, h), float)
+    gsd = np.linalg.norm(b - a) / np.sqrt(2.0)
+    step = float(min(1.0, 0.01 * gsd)) if gsd > 0 else 1.0
+    if isinstance(camera, CSMLineScanner):
+        P, R = camera._sensor(camera.image_time(np.array([lc])))
+        cz = np.einsum("nji,nj->ni", R, a[None, :] - P)[0, 2]
+    else:
+        cz = ((a[None, :] - camera.params[:3]) @ camera._rotation())[0, 2]
+    return step, (1.0 if cz >= 0 else -1.0)
 
 
 def _rotvec_quat(q_xyzw, rotvec):
@@ -275,33 +301,15 @@ class CSMSensor(SensorBase):
         return write_state(self.model, path, covariance=full)
 
     # ------------------------------------------------------------ projection
-    @cached_property
+    @property
     def _step_m(self) -> float:
-        """The difference step in the ground point and the metre parameters: a hundredth of the
-        ground sample distance at the image centre, at most 1 m (usgscsm's test cameras image a
-        10 m sphere)."""
-        cam = self.camera
-        h = float(np.mean(cam.height_range_m))
-        a = np.array(cam.image_to_ground_ecef(cam.n_lines / 2.0, cam.n_samples / 2.0, h), float)
-        b = np.array(cam.image_to_ground_ecef(cam.n_lines / 2.0 + 1.0, cam.n_samples / 2.0 + 1.0, h), float)
-        gsd = np.linalg.norm(b - a) / np.sqrt(2.0)
-        return float(min(1.0, 0.01 * gsd)) if gsd > 0 else 1.0
+        """The difference step in the ground point and the metre parameters (`_camera_constants`)."""
+        return _camera_constants(self.camera)[0]
 
-    @cached_property
+    @property
     def _forward_sign(self) -> float:
-        """+1 or -1: the sign of the camera z of the ground the image centre sees. usgscsm
-        takes the surface intersection nearest the sensor on either side of the focal plane
-        (its synthetic test cameras look along -z, CTX along +z); a point on the other side
-        projects to the same pixel but is behind the sensor (status 2)."""
-        cam = self.camera
-        h = float(np.mean(cam.height_range_m))
-        G = np.array(cam.image_to_ground_ecef(cam.n_lines / 2.0, cam.n_samples / 2.0, h), float)[None, :]
-        if self.is_line_scanner:
-            P, R = cam._sensor(cam.image_time(np.array([cam.n_lines / 2.0])))
-            cz = np.einsum("nji,nj->ni", R, G - P)[0, 2]
-        else:
-            cz = ((G - cam.params[:3]) @ cam._rotation())[0, 2]
-        return 1.0 if cz >= 0 else -1.0
+        """+1 or -1: the side of the focal plane the camera sees (`_camera_constants`)."""
+        return _camera_constants(self.camera)[1]
 
     def _project(self, p, jacobians):
         G = self.frame._enu2ecef(p)
